@@ -1,0 +1,33 @@
+//! `cobev`: the command-line front end. It parses arguments and calls the library crates; no
+//! logic of its own lives here. Each subcommand's argument struct and handler live in
+//! `src/cmd/<name>.rs`.
+
+use clap::{Parser, Subcommand};
+
+mod cmd;
+
+#[derive(Parser)]
+#[command(name = "cobev", version, about = "CoBEV roadside monocular 3D detection toolkit")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Print the class mappings of the DAIR-V2X-I and Rope3D benchmarks.
+    Classes(cmd::classes::Args),
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Classes(a) => cmd::classes::run(a),
+    }
+}

@@ -1,0 +1,13 @@
+//! Roadside camera datasets for CoBEV: readers and writers for DAIR-V2X-I (native layout and
+//! its KITTI export) and Rope3D, one set of frame conventions, and the augmentation and
+//! camera-perturbation transforms the detector consumes.
+//!
+//! Every reader returns a [`DataError`] naming the file (and line) of a malformed input; nothing
+//! in this crate panics on bad data.
+
+pub mod classes;
+pub mod error;
+pub mod frames;
+pub mod kitti;
+
+pub use error::{DataError, Result};
