@@ -9,5 +9,6 @@ pub mod classes;
 pub mod error;
 pub mod frames;
 pub mod kitti;
+pub mod shared;
 
 pub use error::{DataError, Result};
