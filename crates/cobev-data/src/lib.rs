@@ -6,8 +6,10 @@
 //! in this crate panics on bad data.
 
 pub mod classes;
+pub mod dair;
 pub mod error;
 pub mod frames;
+pub mod image_io;
 pub mod kitti;
 pub mod shared;
 
