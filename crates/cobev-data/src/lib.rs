@@ -5,12 +5,15 @@
 //! Every reader returns a [`DataError`] naming the file (and line) of a malformed input; nothing
 //! in this crate panics on bad data.
 
+pub mod augment;
 pub mod classes;
 pub mod dair;
 pub mod error;
 pub mod frames;
 pub mod image_io;
 pub mod kitti;
+pub mod perturb;
 pub mod shared;
+pub mod warp;
 
 pub use error::{DataError, Result};
