@@ -1,0 +1,1 @@
+//! AP binned by object distance or camera height.
