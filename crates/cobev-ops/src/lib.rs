@@ -1,0 +1,8 @@
+//! CoBEV's candle custom ops. Each file holds one op with its forward, its backward and its
+//! finite-difference gradient test side by side; [`gradcheck`] is the shared f64 checker.
+//!
+//! All ops run on the CPU (f32 for training, f64 for gradient checks).
+
+pub mod conv3d;
+pub mod gradcheck;
+pub mod voxel_pooling;
