@@ -12,7 +12,11 @@ pub mod error;
 pub mod frames;
 pub mod image_io;
 pub mod kitti;
+pub mod kitti_layout;
+pub mod pcd;
 pub mod perturb;
+pub mod rope3d;
+pub mod sample;
 pub mod shared;
 pub mod warp;
 

@@ -125,3 +125,89 @@ fn dair_files_round_trip_exactly() {
         "{e}"
     );
 }
+
+/// A three-frame DAIR dataset written with the writers, read through `DatasetSpec`, decoded
+/// in parallel and through the prefetching iterator.
+#[test]
+fn dair_dataset_through_the_sample_api() {
+    use cobev_data::pcd;
+    use cobev_data::sample::{Dataset, DatasetFormat, DatasetSpec};
+    use std::sync::Arc;
+
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let calib = camera();
+    let mut records = Vec::new();
+    for (k, id) in ["000001", "000005", "000009"].iter().enumerate() {
+        let f = DairFrameFiles::standard(id, &calib, objects());
+        f.write(root).unwrap();
+        let img = image::RgbImage::from_pixel(64, 36, image::Rgb([k as u8 * 50, 7, 9]));
+        image_io::write_rgb(root.join(&f.record.image_path), &img).unwrap();
+        let pts = vec![[k as f32, 1.0, -1.5, 0.25]; k + 1];
+        pcd::write_pcd(
+            root.join(f.record.pointcloud_path.as_ref().unwrap()),
+            &pts,
+            pcd::PcdEncoding::Binary,
+        )
+        .unwrap();
+        records.push(f.record);
+    }
+    dair::write_data_info(root.join(dair::DATA_INFO), &records).unwrap();
+    let mut s = Splits::default();
+    s.set("train", vec!["000009".into(), "000001".into()]);
+    s.set("val", vec!["000005".into()]);
+    dair::write_splits(root.join("split.json"), &s).unwrap();
+
+    let mut spec = DatasetSpec::new(DatasetFormat::Dair, root, "train");
+    spec.split_file = Some(root.join("split.json"));
+    spec.load_points = true;
+    let ds = Dataset::open(&spec).unwrap();
+    assert_eq!(ds.ids(), ["000009", "000001"]);
+    let batch = ds.load_batch(&[1, 0, 5]);
+    assert_eq!(batch.len(), 3);
+    let s1 = batch[0].as_ref().unwrap();
+    assert_eq!(s1.id, "000001");
+    assert_eq!(s1.points.as_ref().unwrap().len(), 1);
+    assert_eq!(s1.calib.image_size, (64, 36));
+    assert_eq!(s1.objects.len(), 2);
+    // dair-train map over the training classes: Car → car (0), Pedestrian → pedestrian (8).
+    assert_eq!(s1.objects[0].class_id, Some(0));
+    assert_eq!(s1.objects[1].class_id, Some(8));
+    assert_eq!(s1.objects[0].ego_box, Some(objects()[0].ego_box()));
+    assert!((s1.ground.camera_height() - calib.height()).abs() < 1e-9);
+    assert_eq!(batch[1].as_ref().unwrap().points.as_ref().unwrap().len(), 3);
+    assert!(batch[2]
+        .as_ref()
+        .unwrap_err()
+        .to_string()
+        .contains("out of range"));
+
+    let ds = Arc::new(ds);
+    let got: Vec<Vec<String>> = ds
+        .prefetch(vec![vec![0], vec![1, 0], vec![1]], 1)
+        .map(|b| b.into_iter().map(|r| r.unwrap().id).collect())
+        .collect();
+    assert_eq!(
+        got,
+        [vec!["000009"], vec!["000001", "000009"], vec!["000001"]]
+    );
+    // Dropping a prefetcher early stops its thread.
+    let mut it = ds.prefetch(vec![vec![0]; 50], 2);
+    assert!(it.next().is_some());
+    drop(it);
+
+    // A missing image is an error that names it, not a panic.
+    std::fs::remove_file(root.join("image/000005.jpg")).unwrap();
+    spec.split = "val".into();
+    let e = Dataset::open(&spec)
+        .unwrap()
+        .load(0)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("000005.jpg"), "{e}");
+    // A DAIR split other than `all` needs a split file.
+    spec.split_file = None;
+    assert!(Dataset::open(&spec).is_err());
+    spec.split = "all".into();
+    assert_eq!(Dataset::open(&spec).unwrap().len(), 3);
+}

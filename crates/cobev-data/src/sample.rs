@@ -1,0 +1,437 @@
+//! One training/evaluation sample, whatever the dataset layout, and a dataset abstraction that
+//! selects a split and decodes samples in parallel.
+//!
+//! * [`Sample`]: id, decoded RGB image, [`CameraCalib`], ground plane, objects (raw class, class
+//!   id, optional [`EgoBox`], 2D box, truncation, occlusion, alpha), optional LiDAR points.
+//! * [`Source`]: DAIR-V2X-I native, Rope3D native, or a KITTI-format export.
+//! * [`Dataset`]: a source, the ids of one split and the [`SampleOptions`];
+//!   [`Dataset::load_batch`] decodes a list of indices with rayon and
+//!   [`Dataset::prefetch`] runs batches ahead of a training loop on a background thread.
+//! * [`DatasetSpec`]: the serde form of all of the above, for configs.
+
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{sync_channel, Receiver};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+
+use image::RgbImage;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::classes::ClassMap;
+use crate::dair::{DairDataset, LabelSource};
+use crate::error::{DataError, Result};
+use crate::frames::{CameraCalib, EgoBox, GroundPlane};
+use crate::image_io;
+use crate::kitti_layout::KittiLayout;
+use crate::pcd::{self, Point};
+use crate::rope3d::{Rope3dDataset, Rope3dProtocol, Rope3dSplit};
+
+/// The 10 nuScenes class names CoBEV/BEVHeight train on, in the reference's order (the order
+/// of the CenterPoint tasks, architecture.md).
+pub const TRAINING_CLASSES: [&str; 10] = [
+    "car",
+    "truck",
+    "construction_vehicle",
+    "bus",
+    "trailer",
+    "barrier",
+    "motorcycle",
+    "bicycle",
+    "pedestrian",
+    "traffic_cone",
+];
+
+/// A class map plus the ordered class list its targets index into: `id(raw)` is the position
+/// of `map.get(raw)` in `names`, `None` if the map drops the raw name or the target is not
+/// listed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ClassList {
+    pub map: ClassMap,
+    pub names: Vec<String>,
+}
+
+impl ClassList {
+    pub fn new(map: ClassMap, names: Vec<String>) -> Self {
+        ClassList { map, names }
+    }
+
+    /// The map's distinct targets, sorted, as the class list.
+    pub fn from_map(map: ClassMap) -> Self {
+        let names = map.targets().into_iter().map(String::from).collect();
+        ClassList { map, names }
+    }
+
+    /// `map` over [`TRAINING_CLASSES`].
+    pub fn training(map: ClassMap) -> Self {
+        let names = TRAINING_CLASSES.iter().map(|s| s.to_string()).collect();
+        ClassList { map, names }
+    }
+
+    pub fn id(&self, raw: &str) -> Option<usize> {
+        let target = self.map.get(raw)?;
+        self.names.iter().position(|n| n == target)
+    }
+
+    pub fn name(&self, id: usize) -> Option<&str> {
+        self.names.get(id).map(String::as_str)
+    }
+}
+
+/// One annotated object of a sample.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SampleObject {
+    /// Class name exactly as the label file writes it.
+    pub class_raw: String,
+    /// Index into the dataset's [`ClassList`]; `None` for classes the map drops.
+    pub class_id: Option<usize>,
+    /// The 3D box in the ego frame; `None` for 2D-only annotations (Rope3D rows with all-zero 3D
+    /// fields).
+    pub ego_box: Option<EgoBox>,
+    /// 2D box (x1, y1, x2, y2) in pixels of the original image.
+    pub bbox: [f64; 4],
+    /// DAIR and Rope3D: the integer state 0/1/2; KITTI: a fraction in [0, 1].
+    pub truncated: f64,
+    pub occluded: i32,
+    pub alpha: f64,
+}
+
+/// A decoded sample.
+#[derive(Debug, Clone)]
+pub struct Sample {
+    pub id: String,
+    pub image: RgbImage,
+    /// Intrinsics at the image's resolution and camera → ego.
+    pub calib: CameraCalib,
+    /// The ground plane in camera coordinates. DAIR: derived from cam→ego (ego z = 0); Rope3D
+    /// and exports with a denorm: the file's plane.
+    pub ground: GroundPlane,
+    pub objects: Vec<SampleObject>,
+    /// LiDAR points in the ego frame (x, y, z, intensity), when loaded and available.
+    pub points: Option<Vec<Point>>,
+}
+
+/// What a sample load produces.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SampleOptions {
+    pub classes: ClassList,
+    /// Read the point cloud (DAIR `velodyne/*.pcd`, KITTI export `velodyne/*.bin`). Rope3D has
+    /// none.
+    pub load_points: bool,
+    /// DAIR label folder (BEVHeight/CoBEV use `label/camera`).
+    pub dair_labels: LabelSource,
+}
+
+impl SampleOptions {
+    /// Training classes with the given map preset, no points, camera labels.
+    pub fn with_map(map: ClassMap) -> Self {
+        SampleOptions {
+            classes: ClassList::training(map),
+            load_points: false,
+            dair_labels: LabelSource::Camera,
+        }
+    }
+}
+
+/// A dataset layout.
+#[derive(Debug, Clone)]
+pub enum Source {
+    Dair(DairDataset),
+    Rope3d(Rope3dDataset),
+    Kitti(KittiLayout),
+}
+
+impl Source {
+    pub fn root(&self) -> &Path {
+        match self {
+            Source::Dair(d) => d.root(),
+            Source::Rope3d(d) => d.root(),
+            Source::Kitti(d) => d.root(),
+        }
+    }
+
+    /// Loads the sample of frame `id`.
+    pub fn load(&self, id: &str, opts: &SampleOptions) -> Result<Sample> {
+        match self {
+            Source::Dair(d) => load_dair(d, id, opts),
+            Source::Rope3d(d) => d.sample(id, &opts.classes),
+            Source::Kitti(d) => d.sample(id, &opts.classes, opts.load_points),
+        }
+    }
+}
+
+fn load_dair(d: &DairDataset, id: &str, opts: &SampleOptions) -> Result<Sample> {
+    let image = image_io::read_rgb(d.image_path(id)?)?;
+    let calib = d.calib_with_image_size(id, image.dimensions())?;
+    let objects = d
+        .objects(id, opts.dair_labels)?
+        .into_iter()
+        .map(|o| SampleObject {
+            class_id: opts.classes.id(&o.kind),
+            ego_box: Some(o.ego_box()),
+            bbox: o.bbox,
+            truncated: o.truncated_state as f64,
+            occluded: o.occluded_state,
+            alpha: o.alpha,
+            class_raw: o.kind,
+        })
+        .collect();
+    let points = if opts.load_points {
+        Some(pcd::read_points(d.pointcloud_path(id)?)?)
+    } else {
+        None
+    };
+    Ok(Sample {
+        id: id.to_string(),
+        ground: calib.ground(),
+        image,
+        calib,
+        objects,
+        points,
+    })
+}
+
+/// A source restricted to the ids of one split.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    source: Source,
+    ids: Vec<String>,
+    opts: SampleOptions,
+}
+
+impl Dataset {
+    pub fn new(source: Source, ids: Vec<String>, opts: SampleOptions) -> Self {
+        Dataset { source, ids, opts }
+    }
+
+    /// Opens the dataset a spec describes (see [`DatasetSpec`]).
+    pub fn open(spec: &DatasetSpec) -> Result<Self> {
+        spec.open()
+    }
+
+    pub fn source(&self) -> &Source {
+        &self.source
+    }
+
+    pub fn options(&self) -> &SampleOptions {
+        &self.opts
+    }
+
+    pub fn len(&self) -> usize {
+        self.ids.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.ids.is_empty()
+    }
+
+    pub fn ids(&self) -> &[String] {
+        &self.ids
+    }
+
+    /// Loads sample `i` of the split.
+    pub fn load(&self, i: usize) -> Result<Sample> {
+        let id = self.ids.get(i).ok_or_else(|| {
+            DataError::invalid(
+                self.source.root(),
+                format!("sample index {i} out of range ({} samples)", self.ids.len()),
+            )
+        })?;
+        self.source.load(id, &self.opts)
+    }
+
+    /// Decodes the samples at `indices` in parallel (rayon); results keep the order of
+    /// `indices`, and one bad frame does not stop the others.
+    pub fn load_batch(&self, indices: &[usize]) -> Vec<Result<Sample>> {
+        indices.par_iter().map(|&i| self.load(i)).collect()
+    }
+
+    /// Decodes `batches` ahead of the consumer on a background thread, keeping at most `depth`
+    /// decoded batches waiting (each batch decoded with [`Self::load_batch`]). Dropping the
+    /// iterator stops the thread after the batch in flight.
+    pub fn prefetch(self: &Arc<Self>, batches: Vec<Vec<usize>>, depth: usize) -> Prefetch {
+        let (tx, rx) = sync_channel(depth.max(1));
+        let ds = Arc::clone(self);
+        let handle = std::thread::spawn(move || {
+            for b in batches {
+                if tx.send(ds.load_batch(&b)).is_err() {
+                    break;
+                }
+            }
+        });
+        Prefetch {
+            rx: Some(rx),
+            handle: Some(handle),
+        }
+    }
+}
+
+/// Iterator returned by [`Dataset::prefetch`]: one `Vec<Result<Sample>>` per batch, in order.
+pub struct Prefetch {
+    rx: Option<Receiver<Vec<Result<Sample>>>>,
+    handle: Option<JoinHandle<()>>,
+}
+
+impl Iterator for Prefetch {
+    type Item = Vec<Result<Sample>>;
+    fn next(&mut self) -> Option<Self::Item> {
+        self.rx.as_ref()?.recv().ok()
+    }
+}
+
+impl Drop for Prefetch {
+    fn drop(&mut self) {
+        // Closing the channel first makes the producer's next send fail, so the join is short.
+        self.rx.take();
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+/// Dataset layout named in a [`DatasetSpec`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DatasetFormat {
+    /// DAIR-V2X-I single-infrastructure native layout.
+    Dair,
+    /// Rope3D native layout.
+    Rope3d,
+    /// A KITTI-format export (`training/…` + `ImageSets/*.txt`).
+    Kitti,
+}
+
+fn default_split() -> String {
+    "train".into()
+}
+
+/// Serde description of a dataset split, for configs:
+///
+/// ```json
+/// {"format": "dair", "root": "data/dair", "split": "train",
+///  "split_file": "data/dair/split.json", "class_map": "dair-train"}
+/// ```
+///
+/// * `split`: DAIR: a split name of `split_file` (required unless the split is `all`, which
+///   takes every frame of `data_info.json`); Rope3D: `train` or `val` of `rope3d_protocol`
+///   (or `all`); KITTI export: `ImageSets/{split}.txt` (or `split_file`, a token list).
+/// * `class_map`: a [`ClassMap`] preset or JSON file; default `dair-train` / `rope3d-train` /
+///   `dair-kitti`. `classes`: the class list (default [`TRAINING_CLASSES`] for the native
+///   layouts, the map's targets for a KITTI export).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetSpec {
+    pub format: DatasetFormat,
+    pub root: PathBuf,
+    #[serde(default = "default_split")]
+    pub split: String,
+    #[serde(default)]
+    pub split_file: Option<PathBuf>,
+    #[serde(default)]
+    pub rope3d_protocol: Rope3dProtocol,
+    /// Seed of the homologous Rope3D shuffle.
+    #[serde(default)]
+    pub seed: u64,
+    #[serde(default)]
+    pub class_map: Option<String>,
+    #[serde(default)]
+    pub classes: Option<Vec<String>>,
+    #[serde(default)]
+    pub load_points: bool,
+    #[serde(default)]
+    pub dair_labels: LabelSourceSpec,
+}
+
+/// Serde mirror of [`LabelSource`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LabelSourceSpec {
+    #[default]
+    Camera,
+    Virtuallidar,
+}
+
+impl DatasetSpec {
+    /// A spec with defaults for everything but format, root and split.
+    pub fn new(format: DatasetFormat, root: impl Into<PathBuf>, split: &str) -> Self {
+        DatasetSpec {
+            format,
+            root: root.into(),
+            split: split.to_string(),
+            split_file: None,
+            rope3d_protocol: Rope3dProtocol::default(),
+            seed: 0,
+            class_map: None,
+            classes: None,
+            load_points: false,
+            dair_labels: LabelSourceSpec::Camera,
+        }
+    }
+
+    fn options(&self) -> Result<SampleOptions> {
+        let default_map = match self.format {
+            DatasetFormat::Dair => "dair-train",
+            DatasetFormat::Rope3d => "rope3d-train",
+            DatasetFormat::Kitti => "dair-kitti",
+        };
+        let map = ClassMap::load(self.class_map.as_deref().unwrap_or(default_map))?;
+        let classes = match (&self.classes, self.format) {
+            (Some(names), _) => ClassList::new(map, names.clone()),
+            (None, DatasetFormat::Kitti) => ClassList::from_map(map),
+            (None, _) => ClassList::training(map),
+        };
+        Ok(SampleOptions {
+            classes,
+            load_points: self.load_points,
+            dair_labels: match self.dair_labels {
+                LabelSourceSpec::Camera => LabelSource::Camera,
+                LabelSourceSpec::Virtuallidar => LabelSource::VirtualLidar,
+            },
+        })
+    }
+
+    pub fn open(&self) -> Result<Dataset> {
+        let opts = self.options()?;
+        let (source, ids) = match self.format {
+            DatasetFormat::Dair => {
+                let d = DairDataset::open(&self.root)?;
+                let ids = match (&self.split_file, self.split.as_str()) {
+                    (_, "all") => d.ids().map(String::from).collect(),
+                    (Some(f), name) => d.split(f, name)?,
+                    (None, name) => {
+                        return Err(DataError::invalid(
+                            &self.root,
+                            format!("DAIR split `{name}` needs a `split_file` (or use `all`)"),
+                        ))
+                    }
+                };
+                (Source::Dair(d), ids)
+            }
+            DatasetFormat::Rope3d => {
+                let d = Rope3dDataset::open(&self.root)?;
+                let ids = match self.split.as_str() {
+                    "all" => d.tokens().to_vec(),
+                    "train" => d.split(self.rope3d_protocol, Rope3dSplit::Train, self.seed),
+                    "val" => d.split(self.rope3d_protocol, Rope3dSplit::Val, self.seed),
+                    other => {
+                        return Err(DataError::invalid(
+                            &self.root,
+                            format!("Rope3D split must be train, val or all, found `{other}`"),
+                        ))
+                    }
+                };
+                (Source::Rope3d(d), ids)
+            }
+            DatasetFormat::Kitti => {
+                let d = KittiLayout::open(&self.root)?;
+                let ids = match (&self.split_file, self.split.as_str()) {
+                    (Some(f), _) => crate::kitti_layout::read_id_list(f)?,
+                    (None, "all") => d.ids()?,
+                    (None, name) => d.split(name)?,
+                };
+                (Source::Kitti(d), ids)
+            }
+        };
+        Ok(Dataset::new(source, ids, opts))
+    }
+}
