@@ -1,0 +1,23 @@
+//! The CoBEV training and inference pipeline: everything between a config file and the
+//! numbers of the paper's tables.
+//!
+//! * [`optim`]: AdamW (PyTorch's update) whose moments can be saved and restored.
+//! * [`schedule`]: the reference's LR scaling rule and per-epoch MultiStepLR.
+//! * [`clip`]: global gradient-norm clipping (`clip_grad_norm_`).
+//! * [`init`]: seeded parameter initialisation (candle cannot seed its CPU generator).
+//! * [`checkpoint`]: atomic checkpoint folders (weights, optimizer moments, JSON state).
+//! * [`metrics`]: the JSONL metrics log and the loss-curve PNG.
+//! * [`loader`]: seeded epoch order, augmentation seeds, background batch loading.
+//! * [`train`]: the generic training loop with NaN/inf guard, validation and exact resume.
+
+pub mod checkpoint;
+pub mod clip;
+pub mod error;
+pub mod init;
+pub mod loader;
+pub mod metrics;
+pub mod optim;
+pub mod schedule;
+pub mod train;
+
+pub use error::{PipelineError, Result};

@@ -1,0 +1,137 @@
+//! The learning rate: the reference's scaling rule and its per-epoch MultiStepLR, with an
+//! optional linear warm-up over the first steps (off by default; the reference has none).
+//!
+//! Reference (`bev_height_lss_r50_*.py`, `configure_optimizers`):
+//! `lr = basic_lr_per_img · batch_size_per_device · gpus` with `basic_lr_per_img = 2e-4 / 64`,
+//! and `MultiStepLR(optimizer, milestones, gamma=0.1)` stepped once per epoch by Lightning, so
+//! during (0-based) epoch e the rate is `lr · γ^{#milestones ≤ e}`.
+
+use serde::{Deserialize, Serialize};
+
+/// The reference's learning rate per image of the global batch: 2e-4 / 64.
+pub const REFERENCE_LR_PER_IMAGE: f64 = 2e-4 / 64.0;
+
+/// `lr_per_image · global_batch`: the reference's scaling rule (2e-4 for a global batch of 64).
+pub fn scaled_lr(lr_per_image: f64, global_batch: usize) -> f64 {
+    lr_per_image * global_batch as f64
+}
+
+/// Linear warm-up from `start_factor · lr` to `lr` over the first `steps` optimizer steps.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Warmup {
+    pub steps: u64,
+    pub start_factor: f64,
+}
+
+/// A per-epoch multi-step schedule.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MultiStepLr {
+    /// 0-based epochs at whose start the rate is multiplied by `gamma` (PyTorch's
+    /// `MultiStepLR` milestones; the reference: [19, 23] for R50, [50, 120] for R101).
+    pub milestones: Vec<usize>,
+    pub gamma: f64,
+    pub warmup: Option<Warmup>,
+}
+
+impl Default for MultiStepLr {
+    /// The reference's R50 configs: milestones [19, 23], γ = 0.1.
+    fn default() -> Self {
+        MultiStepLr {
+            milestones: vec![19, 23],
+            gamma: 0.1,
+            warmup: None,
+        }
+    }
+}
+
+impl MultiStepLr {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.milestones.windows(2).any(|w| w[0] >= w[1]) {
+            return Err(format!(
+                "`milestones` = {:?}: expected strictly increasing epochs",
+                self.milestones
+            ));
+        }
+        if !(self.gamma.is_finite() && self.gamma > 0.0 && self.gamma <= 1.0) {
+            return Err(format!(
+                "`gamma` = {}: expected a value in (0, 1]",
+                self.gamma
+            ));
+        }
+        if let Some(w) = &self.warmup {
+            if !(w.start_factor.is_finite() && w.start_factor > 0.0 && w.start_factor <= 1.0) {
+                return Err(format!(
+                    "`warmup.start_factor` = {}: expected a value in (0, 1]",
+                    w.start_factor
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The rate for the optimizer step `step` (0-based, counted over the whole run) taken
+    /// during epoch `epoch` (0-based).
+    pub fn lr(&self, base_lr: f64, epoch: usize, step: u64) -> f64 {
+        let decays = self.milestones.iter().filter(|&&m| m <= epoch).count();
+        let lr = base_lr * self.gamma.powi(decays as i32);
+        match self.warmup {
+            Some(w) if step < w.steps => {
+                let f = w.start_factor + (1.0 - w.start_factor) * step as f64 / w.steps as f64;
+                lr * f
+            }
+            _ => lr,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reference_scaling_gives_2e4_for_64_images() {
+        assert!((scaled_lr(REFERENCE_LR_PER_IMAGE, 64) - 2e-4).abs() < 1e-18);
+        assert!((scaled_lr(REFERENCE_LR_PER_IMAGE, 8) - 2.5e-5).abs() < 1e-18);
+    }
+
+    #[test]
+    fn multistep_matches_pytorch_milestone_semantics() {
+        let s = MultiStepLr::default();
+        // PyTorch: after e scheduler steps lr = base·γ^bisect_right(milestones, e).
+        assert_eq!(s.lr(1.0, 0, 0), 1.0);
+        assert_eq!(s.lr(1.0, 18, 0), 1.0);
+        assert!((s.lr(1.0, 19, 0) - 0.1).abs() < 1e-15);
+        assert!((s.lr(1.0, 22, 0) - 0.1).abs() < 1e-15);
+        assert!((s.lr(1.0, 23, 0) - 0.01).abs() < 1e-15);
+        assert!((s.lr(1.0, 99, 0) - 0.01).abs() < 1e-15);
+    }
+
+    #[test]
+    fn warmup_ramps_linearly_then_hands_over() {
+        let s = MultiStepLr {
+            milestones: vec![],
+            gamma: 0.1,
+            warmup: Some(Warmup {
+                steps: 10,
+                start_factor: 0.1,
+            }),
+        };
+        assert!((s.lr(2.0, 0, 0) - 0.2).abs() < 1e-15);
+        assert!((s.lr(2.0, 0, 5) - 1.1).abs() < 1e-15);
+        assert_eq!(s.lr(2.0, 3, 10), 2.0);
+    }
+
+    #[test]
+    fn validation_names_the_field() {
+        let mut s = MultiStepLr {
+            milestones: vec![5, 5],
+            ..Default::default()
+        };
+        assert!(s.validate().unwrap_err().contains("milestones"));
+        s.milestones = vec![];
+        s.gamma = 0.0;
+        assert!(s.validate().unwrap_err().contains("gamma"));
+    }
+}
