@@ -8,6 +8,7 @@
 //! Prints the time of the in-memory evaluation (what training calls after each validation)
 //! and of the folder path (write KITTI files, load them, evaluate), as `cobev eval` runs it.
 
+use std::f64::consts::PI;
 use std::time::Instant;
 
 use cobev_data::frames::{image_extent, CamBox, Vec3};
@@ -71,7 +72,7 @@ fn synth_frame(id: usize, rng: &mut ChaCha8Rng, k: &Matrix3<f64>) -> FrameLabels
             h: dims[0] * rng.gen_range(0.9..1.1),
             w: dims[1] * rng.gen_range(0.9..1.1),
             l: dims[2] * rng.gen_range(0.9..1.1),
-            ry: rng.gen_range(-3.14..3.14),
+            ry: rng.gen_range(-PI..PI),
         };
         let Some(g) = object(kind, &b, k, rng.gen_range(0..3)) else {
             continue;
@@ -105,7 +106,7 @@ fn synth_frame(id: usize, rng: &mut ChaCha8Rng, k: &Matrix3<f64>) -> FrameLabels
             h: 1.5,
             w: 1.8,
             l: 4.3,
-            ry: rng.gen_range(-3.14..3.14),
+            ry: rng.gen_range(-PI..PI),
         };
         if let Some(mut o) = object(
             ["Car", "Pedestrian", "Cyclist"][rng.gen_range(0..3)],
