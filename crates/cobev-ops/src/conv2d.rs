@@ -1,0 +1,745 @@
+//! Fast 2-D convolution (and transposed convolution) on the CPU, as candle custom ops with
+//! hand-written backward passes.
+//!
+//! Stock candle 0.11 runs a CPU conv2d at 12–25 GFLOP/s, its grad-input through a direct loop
+//! kernel with no GEMM, and grouped convs as one conv per group (notes/candle.md §5). Here the
+//! forward, the grad-input and the grad-weight are all im2col/col2im in cache-sized tiles plus a
+//! single-threaded AVX-512 GEMM per core ([`gemm`]), grouped convs are batched GEMMs, and the
+//! kernels are generic over f32 (training) and f64 (gradient checks). See `kernels.rs` for the
+//! tiling and the parallel decomposition of each pass.
+//!
+//! Layouts are PyTorch's: input `[N, C, H, W]`, conv weight `[O, C/groups, kh, kw]`,
+//! transposed-conv weight `[C_in, C_out/groups, kh, kw]`, bias `[O]`. Stride, padding and
+//! dilation are per axis (`[h, w]`).
+//!
+//! Dispatch: [`conv2d`] / [`conv_transpose2d`] pick the backend from [`conv_backend`]: the
+//! environment variable `COBEV_CONV` (`fast`, the default, or `candle`), overridable in-process
+//! with [`set_conv_backend`] (the benchmark compares both in one run). The fast path runs for
+//! CPU tensors of f32/f64; other devices (CUDA keeps cuDNN/cuBLAS) and dtypes go to stock
+//! candle, through [`conv2d_candle`], which sidesteps candle's stride-2 backward bug.
+
+pub mod gemm;
+mod im2col;
+mod kernels;
+
+use candle_core::backend::BackendStorage;
+use candle_core::{
+    bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType,
+};
+use gemm::Float;
+#[doc(hidden)]
+pub use kernels::set_tile_pixels_override;
+use kernels::Geom;
+use std::sync::atomic::{AtomicU8, Ordering};
+
+/// Stride, zero padding, dilation (each `[along H, along W]`) and groups of a convolution.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Conv2dParams {
+    pub stride: [usize; 2],
+    pub padding: [usize; 2],
+    pub dilation: [usize; 2],
+    pub groups: usize,
+}
+
+impl Default for Conv2dParams {
+    fn default() -> Self {
+        Conv2dParams {
+            stride: [1; 2],
+            padding: [0; 2],
+            dilation: [1; 2],
+            groups: 1,
+        }
+    }
+}
+
+impl Conv2dParams {
+    /// Square parameters, in the argument order of candle's `Tensor::conv2d`.
+    pub fn new(padding: usize, stride: usize, dilation: usize, groups: usize) -> Self {
+        Conv2dParams {
+            stride: [stride; 2],
+            padding: [padding; 2],
+            dilation: [dilation; 2],
+            groups,
+        }
+    }
+
+    /// Output `(oh, ow)` for an `h × w` input and a `kh × kw` kernel.
+    pub fn out_size(&self, h: usize, w: usize, kh: usize, kw: usize) -> Result<(usize, usize)> {
+        let axis = |n: usize, k: usize, a: usize| -> Result<usize> {
+            let (s, p, d) = (self.stride[a], self.padding[a], self.dilation[a]);
+            if s == 0 || d == 0 || k == 0 {
+                bail!("conv2d: stride, dilation and kernel must be ≥ 1 (got {self:?}, kernel {kh}x{kw})");
+            }
+            let span = d * (k - 1) + 1;
+            if n + 2 * p < span {
+                bail!(
+                    "conv2d: input {h}x{w} padded by {:?} is smaller than the dilated kernel {kh}x{kw} (dilation {:?})",
+                    self.padding,
+                    self.dilation
+                );
+            }
+            Ok((n + 2 * p - span) / s + 1)
+        };
+        Ok((axis(h, kh, 0)?, axis(w, kw, 1)?))
+    }
+
+    /// Validates the shapes and builds the kernel geometry.
+    fn geom(&self, x: &[usize], w: &[usize]) -> Result<Geom> {
+        let (&[n, c, h, wi], &[o, cg, kh, kw]) = (x, w) else {
+            bail!("conv2d: input {x:?} and weight {w:?} must both be 4-D");
+        };
+        let g = self.groups;
+        if g == 0 || c != cg * g || o % g != 0 {
+            bail!(
+                "conv2d: input channels {c}, weight {w:?} and groups {g} disagree \
+                 (need C = weight dim 1 × groups and O divisible by groups)"
+            );
+        }
+        let (oh, ow) = self.out_size(h, wi, kh, kw)?;
+        Ok(Geom {
+            n,
+            c,
+            h,
+            w: wi,
+            o,
+            kh,
+            kw,
+            sh: self.stride[0],
+            sw: self.stride[1],
+            ph: self.padding[0],
+            pw: self.padding[1],
+            dh: self.dilation[0],
+            dw: self.dilation[1],
+            groups: g,
+            oh,
+            ow,
+        })
+    }
+}
+
+/// Stride, padding, output padding, dilation (each `[h, w]`) and groups of a transposed
+/// convolution (PyTorch's `ConvTranspose2d`): output size `(H−1)·s − 2p + d·(k−1) + op + 1`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConvTranspose2dParams {
+    pub stride: [usize; 2],
+    pub padding: [usize; 2],
+    pub output_padding: [usize; 2],
+    pub dilation: [usize; 2],
+    pub groups: usize,
+}
+
+impl Default for ConvTranspose2dParams {
+    fn default() -> Self {
+        ConvTranspose2dParams {
+            stride: [1; 2],
+            padding: [0; 2],
+            output_padding: [0; 2],
+            dilation: [1; 2],
+            groups: 1,
+        }
+    }
+}
+
+impl ConvTranspose2dParams {
+    /// Square parameters, in the argument order of candle's `Tensor::conv_transpose2d`.
+    pub fn new(padding: usize, output_padding: usize, stride: usize, dilation: usize) -> Self {
+        ConvTranspose2dParams {
+            stride: [stride; 2],
+            padding: [padding; 2],
+            output_padding: [output_padding; 2],
+            dilation: [dilation; 2],
+            groups: 1,
+        }
+    }
+
+    /// The transposed conv is the adjoint of this conv: its output is our input.
+    fn as_conv(&self) -> Conv2dParams {
+        Conv2dParams {
+            stride: self.stride,
+            padding: self.padding,
+            dilation: self.dilation,
+            groups: self.groups,
+        }
+    }
+
+    /// Geometry of the adjoint conv, whose input `[n, c_out, H_out, W_out]` is our output.
+    fn geom(&self, x: &[usize], w: &[usize]) -> Result<Geom> {
+        let (&[n, cin, h, wi], &[wcin, coutg, kh, kw]) = (x, w) else {
+            bail!("conv_transpose2d: input {x:?} and weight {w:?} must both be 4-D");
+        };
+        let g = self.groups;
+        if g == 0 || cin != wcin || cin % g != 0 {
+            bail!("conv_transpose2d: input channels {cin}, weight {w:?} and groups {g} disagree");
+        }
+        let mut out = [0; 2];
+        for (a, (&n_in, &k)) in [h, wi].iter().zip(&[kh, kw]).enumerate() {
+            let (s, p, op, d) = (
+                self.stride[a],
+                self.padding[a],
+                self.output_padding[a],
+                self.dilation[a],
+            );
+            if s == 0 || d == 0 || k == 0 || n_in == 0 {
+                bail!("conv_transpose2d: stride, dilation, kernel and input must be ≥ 1 ({self:?}, input {x:?}, weight {w:?})");
+            }
+            if op >= s && op >= d {
+                bail!("conv_transpose2d: output padding {op} must be smaller than the stride or the dilation ({self:?})");
+            }
+            let full = (n_in - 1) * s + d * (k - 1) + op + 1;
+            if full <= 2 * p {
+                bail!("conv_transpose2d: padding {p} leaves no output ({self:?}, input {x:?})");
+            }
+            out[a] = full - 2 * p;
+        }
+        let geom = self.as_conv().geom(&[n, coutg * g, out[0], out[1]], w)?;
+        debug_assert_eq!((geom.oh, geom.ow), (h, wi));
+        Ok(geom)
+    }
+}
+
+/// Which implementation [`conv2d`] and [`conv_transpose2d`] run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ConvBackend {
+    /// This module's kernels on CPU f32/f64 (stock candle elsewhere).
+    Fast,
+    /// Stock candle everywhere (for comparison; CUDA always uses it).
+    Candle,
+}
+
+impl std::str::FromStr for ConvBackend {
+    type Err = candle_core::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "fast" => Ok(ConvBackend::Fast),
+            "candle" => Ok(ConvBackend::Candle),
+            other => bail!("COBEV_CONV must be 'fast' or 'candle', got '{other}'"),
+        }
+    }
+}
+
+/// 0: not decided yet (read `COBEV_CONV` on first use), 1: fast, 2: candle.
+static BACKEND: AtomicU8 = AtomicU8::new(0);
+
+/// The process-wide backend: set by [`set_conv_backend`], else `COBEV_CONV`, else `Fast`.
+/// An unknown `COBEV_CONV` value is an error (so a typo can't silently benchmark the wrong one).
+pub fn conv_backend() -> Result<ConvBackend> {
+    match BACKEND.load(Ordering::Relaxed) {
+        1 => Ok(ConvBackend::Fast),
+        2 => Ok(ConvBackend::Candle),
+        _ => {
+            let b = match std::env::var("COBEV_CONV") {
+                Ok(v) => v.parse()?,
+                Err(_) => ConvBackend::Fast,
+            };
+            set_conv_backend(b);
+            Ok(b)
+        }
+    }
+}
+
+/// Overrides the backend for the whole process (all threads).
+pub fn set_conv_backend(b: ConvBackend) {
+    let code = match b {
+        ConvBackend::Fast => 1,
+        ConvBackend::Candle => 2,
+    };
+    BACKEND.store(code, Ordering::Relaxed);
+}
+
+/// Whether the fast kernels handle these tensors (CPU, f32 or f64, same dtype).
+pub fn fast_path_supported(x: &Tensor, w: &Tensor) -> bool {
+    x.device().is_cpu()
+        && w.device().is_cpu()
+        && matches!(x.dtype(), DType::F32 | DType::F64)
+        && w.dtype() == x.dtype()
+}
+
+/// `conv2d(x, w) (+ bias)` through the process-wide backend ([`conv_backend`]).
+pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, p: &Conv2dParams) -> Result<Tensor> {
+    conv2d_with(conv_backend()?, x, w, bias, p)
+}
+
+/// `conv2d` through an explicit backend (`Fast` falls back to candle off CPU f32/f64).
+pub fn conv2d_with(
+    backend: ConvBackend,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    p: &Conv2dParams,
+) -> Result<Tensor> {
+    if backend == ConvBackend::Fast && fast_path_supported(x, w) {
+        conv2d_fast(x, w, bias, p)
+    } else {
+        conv2d_candle(x, w, bias, p)
+    }
+}
+
+fn check_bias(bias: Option<&Tensor>, channels: usize, like: &Tensor) -> Result<()> {
+    if let Some(b) = bias {
+        if b.dims() != [channels] || b.dtype() != like.dtype() {
+            bail!(
+                "conv: bias {:?} {:?} must be [{channels}] {:?}",
+                b.dims(),
+                b.dtype(),
+                like.dtype()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// The fast kernels (CPU, f32/f64 only; an error otherwise). Differentiable in x, w and bias.
+pub fn conv2d_fast(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    p: &Conv2dParams,
+) -> Result<Tensor> {
+    if !fast_path_supported(x, w) {
+        bail!(
+            "conv2d_fast needs CPU f32/f64 tensors of one dtype, got {:?} {:?} / {:?} {:?}",
+            x.device().location(),
+            x.dtype(),
+            w.device().location(),
+            w.dtype()
+        );
+    }
+    let geom = p.geom(x.dims(), w.dims())?;
+    check_bias(bias, geom.o, x)?;
+    let (x, w) = (x.contiguous()?, w.contiguous()?);
+    let op = Conv2dOp(geom);
+    match bias {
+        None => x.apply_op2(&w, op),
+        Some(b) => x.apply_op3(&w, &b.contiguous()?, op),
+    }
+}
+
+/// Stock candle's conv2d, made safe to differentiate: candle's backward takes the stride
+/// remainder of H for W too and fails (notes/candle.md §1) unless both agree, so the smaller
+/// remainder's axis gets extra zero rows/columns at its far end, which changes neither the
+/// output nor the gradient. Unequal paddings are applied by hand; candle has one stride and one
+/// dilation for both axes, so unequal ones are an error here.
+pub fn conv2d_candle(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    p: &Conv2dParams,
+) -> Result<Tensor> {
+    let geom = p.geom(x.dims(), w.dims())?;
+    check_bias(bias, geom.o, x)?;
+    if p.stride[0] != p.stride[1] || p.dilation[0] != p.dilation[1] {
+        bail!("stock candle conv2d takes one stride and one dilation for both axes, got {p:?}");
+    }
+    let (s, d) = (p.stride[0], p.dilation[0]);
+    let mut x = x.clone();
+    let mut pad = p.padding[0];
+    if p.padding[0] != p.padding[1] {
+        x = x
+            .pad_with_zeros(2, p.padding[0], p.padding[0])?
+            .pad_with_zeros(3, p.padding[1], p.padding[1])?;
+        pad = 0;
+    }
+    if s > 1 {
+        let (_, _, h, wi) = x.dims4()?;
+        let rem = |n: usize, k: usize| (n + 2 * pad - d * (k - 1) - 1) % s;
+        let (rh, rw) = (rem(h, geom.kh), rem(wi, geom.kw));
+        if rh < rw {
+            x = x.pad_with_zeros(2, 0, rw - rh)?;
+        } else if rw < rh {
+            x = x.pad_with_zeros(3, 0, rh - rw)?;
+        }
+    }
+    let y = x.conv2d(w, pad, s, d, p.groups)?;
+    match bias {
+        None => Ok(y),
+        Some(b) => y.broadcast_add(&b.reshape((1, geom.o, 1, 1))?),
+    }
+}
+
+/// `conv_transpose2d(x, w) (+ bias)` through the process-wide backend ([`conv_backend`]).
+pub fn conv_transpose2d(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    p: &ConvTranspose2dParams,
+) -> Result<Tensor> {
+    conv_transpose2d_with(conv_backend()?, x, w, bias, p)
+}
+
+/// `conv_transpose2d` through an explicit backend.
+pub fn conv_transpose2d_with(
+    backend: ConvBackend,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    p: &ConvTranspose2dParams,
+) -> Result<Tensor> {
+    if backend == ConvBackend::Fast && fast_path_supported(x, w) {
+        conv_transpose2d_fast(x, w, bias, p)
+    } else {
+        conv_transpose2d_candle(x, w, bias, p)
+    }
+}
+
+/// The fast transposed conv: the grad-input kernel of the adjoint conv (for SECONDFPN's k = s
+/// the col2im never overlaps and is a pure reshape). Differentiable in x, w and bias.
+pub fn conv_transpose2d_fast(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    p: &ConvTranspose2dParams,
+) -> Result<Tensor> {
+    if !fast_path_supported(x, w) {
+        bail!("conv_transpose2d_fast needs CPU f32/f64 tensors of one dtype");
+    }
+    let geom = p.geom(x.dims(), w.dims())?;
+    check_bias(bias, geom.c, x)?;
+    let (x, w) = (x.contiguous()?, w.contiguous()?);
+    let op = ConvTranspose2dOp(geom);
+    match bias {
+        None => x.apply_op2(&w, op),
+        Some(b) => x.apply_op3(&w, &b.contiguous()?, op),
+    }
+}
+
+/// Stock candle's conv_transpose2d (one padding, output padding, stride and dilation for both
+/// axes; groups by splitting the channels, which candle's op lacks).
+pub fn conv_transpose2d_candle(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    p: &ConvTranspose2dParams,
+) -> Result<Tensor> {
+    let geom = p.geom(x.dims(), w.dims())?;
+    check_bias(bias, geom.c, x)?;
+    let sq = |v: [usize; 2]| v[0] == v[1];
+    if !(sq(p.stride) && sq(p.padding) && sq(p.output_padding) && sq(p.dilation)) {
+        bail!(
+            "stock candle conv_transpose2d takes one value per parameter for both axes, got {p:?}"
+        );
+    }
+    let run = |x: &Tensor, w: &Tensor| {
+        x.conv_transpose2d(
+            w,
+            p.padding[0],
+            p.output_padding[0],
+            p.stride[0],
+            p.dilation[0],
+        )
+    };
+    let y = if p.groups == 1 {
+        run(x, w)?
+    } else {
+        let (cin_g, g) = (geom.o / p.groups, p.groups);
+        let parts = (0..g)
+            .map(|i| {
+                run(
+                    &x.narrow(1, i * cin_g, cin_g)?,
+                    &w.narrow(0, i * cin_g, cin_g)?,
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Tensor::cat(&parts, 1)?
+    };
+    match bias {
+        None => Ok(y),
+        Some(b) => y.broadcast_add(&b.reshape((1, geom.c, 1, 1))?),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Custom ops. The forward ops record their backward; the backward passes are themselves custom
+// ops applied without a backward (candle has no second-order gradients anyway).
+
+/// The contiguous slice of a storage (the wrappers make every operand contiguous).
+fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
+        None => bail!("conv: operand is not contiguous"),
+    }
+}
+
+/// Runs `f` with the operands' element type (f32 or f64).
+macro_rules! dispatch {
+    ($s:expr, $name:expr, |$t:ident| $body:expr) => {
+        match $s {
+            CpuStorage::F32(_) => {
+                type $t = f32;
+                $body
+            }
+            CpuStorage::F64(_) => {
+                type $t = f64;
+                $body
+            }
+            other => bail!("{}: unsupported dtype {:?}", $name, other.dtype()),
+        }
+    };
+}
+
+fn storage<T: WithDType>(v: Vec<T>) -> CpuStorage {
+    T::to_cpu_storage_owned(v)
+}
+
+fn in_shape(g: &Geom) -> Shape {
+    Shape::from((g.n, g.c, g.h, g.w))
+}
+fn out_shape(g: &Geom) -> Shape {
+    Shape::from((g.n, g.o, g.oh, g.ow))
+}
+fn weight_shape(g: &Geom) -> Shape {
+    Shape::from((g.o, g.c / g.groups, g.kh, g.kw))
+}
+
+/// Per-channel sum of `[N, C, H, W]` (the bias gradient), over the last axis first (candle's
+/// reductions over a non-last axis are slow, notes/candle.md §5).
+fn channel_sum(t: &Tensor) -> Result<Tensor> {
+    let (n, c, h, w) = t.dims4()?;
+    t.contiguous()?.reshape((n, c, h * w))?.sum(2)?.sum(0)
+}
+
+/// Adds `bias[c]` to every pixel of channel `c` of an `[N, C, P]` buffer.
+fn add_channel_bias<T: Float>(y: &mut [T], bias: &[T], pixels: usize) {
+    use rayon::prelude::*;
+    if pixels == 0 {
+        return;
+    }
+    y.par_chunks_mut(pixels)
+        .enumerate()
+        .for_each(|(i, row)| row.iter_mut().for_each(|v| *v += bias[i % bias.len()]));
+}
+
+/// `y = conv(x, w) (+ b)`.
+struct Conv2dOp(Geom);
+
+impl Conv2dOp {
+    fn run<T: Float + WithDType>(
+        &self,
+        x: (&CpuStorage, &Layout),
+        w: (&CpuStorage, &Layout),
+        b: Option<(&CpuStorage, &Layout)>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let bias = b.map(|(s, l)| slice::<T>(s, l)).transpose()?;
+        let y = kernels::forward(&self.0, slice::<T>(x.0, x.1)?, slice::<T>(w.0, w.1)?, bias);
+        Ok((storage(y), out_shape(&self.0)))
+    }
+
+    /// Gradients of x and w (each only if that operand is in the graph).
+    fn grads(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let dx = x
+            .track_op()
+            .then(|| grad.apply_op2_no_bwd(w, &Conv2dGradInput(self.0)))
+            .transpose()?;
+        let dw = w
+            .track_op()
+            .then(|| x.apply_op2_no_bwd(&grad, &Conv2dGradWeight(self.0)))
+            .transpose()?;
+        Ok((dx, dw))
+    }
+}
+
+impl CustomOp2 for Conv2dOp {
+    fn name(&self) -> &'static str {
+        "cobev-conv2d"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        dispatch!(s1, CustomOp2::name(self), |T| self.run::<T>(
+            (s1, l1),
+            (s2, l2),
+            None
+        ))
+    }
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        self.grads(x, w, grad)
+    }
+}
+
+impl CustomOp3 for Conv2dOp {
+    fn name(&self) -> &'static str {
+        "cobev-conv2d-bias"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        dispatch!(s1, CustomOp3::name(self), |T| self.run::<T>(
+            (s1, l1),
+            (s2, l2),
+            Some((s3, l3))
+        ))
+    }
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw) = self.grads(x, w, grad)?;
+        let db = b.track_op().then(|| channel_sum(grad)).transpose()?;
+        Ok((dx, dw, db))
+    }
+}
+
+/// `(dy, w) ↦ dx` of [`Conv2dOp`]; also the forward of [`ConvTranspose2dOp`].
+struct Conv2dGradInput(Geom);
+
+impl CustomOp2 for Conv2dGradInput {
+    fn name(&self) -> &'static str {
+        "cobev-conv2d-grad-input"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        dispatch!(s1, self.name(), |T| {
+            let dx = kernels::grad_input(&self.0, slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
+            Ok((storage(dx), in_shape(&self.0)))
+        })
+    }
+}
+
+/// `(x, dy) ↦ dw` of [`Conv2dOp`].
+struct Conv2dGradWeight(Geom);
+
+impl CustomOp2 for Conv2dGradWeight {
+    fn name(&self) -> &'static str {
+        "cobev-conv2d-grad-weight"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        dispatch!(s1, self.name(), |T| {
+            let dw = kernels::grad_weight(&self.0, slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
+            Ok((storage(dw), weight_shape(&self.0)))
+        })
+    }
+}
+
+/// `y = conv_transpose(x, w) (+ b)`, held as the geometry of the adjoint conv (whose output is
+/// `x` and whose input is `y`).
+struct ConvTranspose2dOp(Geom);
+
+impl ConvTranspose2dOp {
+    fn run<T: Float + WithDType>(
+        &self,
+        x: (&CpuStorage, &Layout),
+        w: (&CpuStorage, &Layout),
+        b: Option<(&CpuStorage, &Layout)>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let mut y = kernels::grad_input(&self.0, slice::<T>(x.0, x.1)?, slice::<T>(w.0, w.1)?);
+        if let Some((s, l)) = b {
+            add_channel_bias(&mut y, slice::<T>(s, l)?, self.0.h * self.0.w);
+        }
+        Ok((storage(y), in_shape(&self.0)))
+    }
+
+    fn grads(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let dx = x
+            .track_op()
+            .then(|| grad.apply_op2_no_bwd(w, &Conv2dOp(self.0)))
+            .transpose()?;
+        let dw = w
+            .track_op()
+            .then(|| grad.apply_op2_no_bwd(x, &Conv2dGradWeight(self.0)))
+            .transpose()?;
+        Ok((dx, dw))
+    }
+}
+
+impl CustomOp2 for ConvTranspose2dOp {
+    fn name(&self) -> &'static str {
+        "cobev-conv-transpose2d"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        dispatch!(s1, CustomOp2::name(self), |T| self.run::<T>(
+            (s1, l1),
+            (s2, l2),
+            None
+        ))
+    }
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        self.grads(x, w, grad)
+    }
+}
+
+impl CustomOp3 for ConvTranspose2dOp {
+    fn name(&self) -> &'static str {
+        "cobev-conv-transpose2d-bias"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        dispatch!(s1, CustomOp3::name(self), |T| self.run::<T>(
+            (s1, l1),
+            (s2, l2),
+            Some((s3, l3))
+        ))
+    }
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw) = self.grads(x, w, grad)?;
+        let db = b.track_op().then(|| channel_sum(grad)).transpose()?;
+        Ok((dx, dw, db))
+    }
+}
