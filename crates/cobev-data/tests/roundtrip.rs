@@ -211,3 +211,226 @@ fn dair_dataset_through_the_sample_api() {
     spec.split = "all".into();
     assert_eq!(Dataset::open(&spec).unwrap().len(), 3);
 }
+
+#[test]
+fn point_cloud_files_round_trip() {
+    use cobev_data::pcd::{self, PcdEncoding};
+    let dir = tempfile::tempdir().unwrap();
+    let pts: Vec<[f32; 4]> = (0..500)
+        .map(|i| {
+            let t = i as f32 * 0.37;
+            [
+                t.sin() * 80.0,
+                t.cos() * 40.0 - 3.0,
+                -1.7 + t * 1e-3,
+                (i % 256) as f32 / 255.0,
+            ]
+        })
+        .collect();
+    for enc in [PcdEncoding::Ascii, PcdEncoding::Binary] {
+        let p = dir.path().join(format!("{enc:?}.pcd"));
+        pcd::write_pcd(&p, &pts, enc).unwrap();
+        assert_eq!(pcd::read_pcd(&p).unwrap(), pts, "{enc:?}");
+        let h = pcd::read_pcd_header(&p).unwrap();
+        assert_eq!((h.points, h.width, h.height), (500, 500, 1));
+        assert_eq!(h.fields, ["x", "y", "z", "intensity"]);
+    }
+    let p = dir.path().join("000000.bin");
+    pcd::write_bin(&p, &pts).unwrap();
+    assert_eq!(std::fs::metadata(&p).unwrap().len(), 500 * 16);
+    assert_eq!(pcd::read_bin(&p).unwrap(), pts);
+    // An empty cloud is valid in both formats.
+    pcd::write_pcd(dir.path().join("e.pcd"), &[], PcdEncoding::Binary).unwrap();
+    assert!(pcd::read_pcd(dir.path().join("e.pcd")).unwrap().is_empty());
+}
+
+#[test]
+fn denorm_and_token_lists_round_trip() {
+    use cobev_data::frames::GroundPlane;
+    use cobev_data::rope3d;
+    let dir = tempfile::tempdir().unwrap();
+    let g = GroundPlane::from_coeffs([-0.01091203, -0.9771157, -0.2124285, 7.0043797493]);
+    let p = dir.path().join("d.txt");
+    rope3d::write_denorm(&p, &g).unwrap();
+    assert_eq!(rope3d::read_denorm(&p).unwrap(), g);
+    let c = camera().ground();
+    rope3d::write_denorm(&p, &c).unwrap();
+    assert_eq!(rope3d::read_denorm(&p).unwrap(), c);
+    let toks: Vec<String> = vec!["a_1".into(), "b_2".into()];
+    rope3d::write_tokens(dir.path().join("t.txt"), &toks).unwrap();
+    assert_eq!(rope3d::read_tokens(dir.path().join("t.txt")).unwrap(), toks);
+}
+
+/// Writes a KITTI-format export (DAIR style: Tr_velo_to_cam; Rope3D style: denorm only) and
+/// reads it back: labels exactly, cameras to 1e-12, ego boxes to 1e-9.
+#[test]
+fn kitti_layout_round_trip() {
+    use cobev_data::frames::CamBox;
+    use cobev_data::kitti::{KittiCalib, KittiObject, Precision};
+    use cobev_data::kitti_layout::{self, KittiFrame, KittiLayout};
+    use cobev_data::sample::{Dataset, DatasetFormat, DatasetSpec};
+
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let calib = camera();
+    let boxes: Vec<EgoBox> = objects().iter().map(|o| o.ego_box()).collect();
+    let rows: Vec<KittiObject> = boxes
+        .iter()
+        .map(|b| {
+            let c: CamBox = b.to_cam(&calib);
+            KittiObject {
+                kind: "Car".into(),
+                truncated: 0.0,
+                occluded: 1,
+                alpha: c.alpha(),
+                bbox: [1.0, 2.0, 30.0, 20.0],
+                h: c.h,
+                w: c.w,
+                l: c.l,
+                location: c.bottom.into(),
+                rotation_y: c.ry,
+                score: None,
+            }
+        })
+        .collect();
+    let img = image::RgbImage::from_pixel(64, 36, image::Rgb([1, 2, 3]));
+    let pts = vec![[1.0f32, 2.0, 3.0, 0.5]];
+    // Frame 000000: DAIR style. Frame 000001: Rope3D style (P2 only + denorm), same camera.
+    kitti_layout::write_frame(
+        root,
+        &KittiFrame {
+            id: "000000".into(),
+            image: Some(&img),
+            labels: rows.clone(),
+            calib: kitti_layout::kitti_calib_for(&calib),
+            denorm: None,
+            points: Some(pts.clone()),
+        },
+        Precision::Shortest,
+    )
+    .unwrap();
+    let mut p2_only = KittiCalib::default();
+    p2_only.p[2] = kitti_layout::kitti_calib_for(&calib).p[2];
+    kitti_layout::write_frame(
+        root,
+        &KittiFrame {
+            id: "000001".into(),
+            image: Some(&img),
+            labels: rows.clone(),
+            calib: p2_only,
+            denorm: Some(calib.ground()),
+            points: None,
+        },
+        Precision::Shortest,
+    )
+    .unwrap();
+    let ids: Vec<String> = vec!["000000".into(), "000001".into()];
+    kitti_layout::write_id_list(root.join("ImageSets/train.txt"), &ids).unwrap();
+
+    let k = KittiLayout::open(root).unwrap();
+    assert_eq!(k.ids().unwrap(), ids);
+    assert_eq!(k.split("train").unwrap(), ids);
+    assert_eq!(k.labels("000000").unwrap(), rows);
+    for id in &ids {
+        let c = k.calib(id).unwrap();
+        assert_eq!(c.image_size, (64, 36));
+        assert_eq!(c.k, calib.k);
+        if id == "000000" {
+            assert!((c.cam2ego - calib.cam2ego).abs().max() < 1e-12);
+        } else {
+            // The denorm fixes the ground frame, not the camera's yaw about the vertical: the
+            // boxes are the same relative to the camera and the ground.
+            assert!((c.height() - calib.height()).abs() < 1e-9);
+        }
+    }
+    let mut spec = DatasetSpec::new(DatasetFormat::Kitti, root, "train");
+    spec.load_points = true;
+    let ds = Dataset::open(&spec).unwrap();
+    let s0 = ds.load(0).unwrap();
+    assert_eq!(s0.points.as_deref(), Some(pts.as_slice()));
+    assert_eq!(s0.objects[0].class_id, Some(0)); // dair-kitti targets: Car, Cyclist, Pedestrian
+    for (o, b) in s0.objects.iter().zip(&boxes) {
+        let e = o.ego_box.unwrap();
+        assert!((e.center - b.center).norm() < 1e-9);
+        assert!(cobev_data::frames::wrap_angle(e.yaw - b.yaw).abs() < 1e-9);
+    }
+    let s1 = ds.load(1).unwrap();
+    assert!(s1.points.is_none());
+    for (o, b) in s1.objects.iter().zip(&boxes) {
+        let e = o.ego_box.unwrap();
+        // Height above ground and distance from the camera's foot are frame-independent.
+        assert!((e.center.z - b.center.z).abs() < 1e-9);
+        let foot = |c: &CameraCalib| {
+            let p = cobev_data::frames::transform_point(&c.cam2ego, &Vec3::zeros());
+            Vec3::new(p.x, p.y, 0.0)
+        };
+        let d0 = (Vec3::new(b.center.x, b.center.y, 0.0) - foot(&calib)).norm();
+        let d1 = (Vec3::new(e.center.x, e.center.y, 0.0) - foot(&s1.calib)).norm();
+        assert!((d0 - d1).abs() < 1e-9);
+    }
+}
+
+/// A Rope3D tree in the full layout (training/validation, four training image folders) opens,
+/// finds images in any folder, and forms both split protocols.
+#[test]
+fn rope3d_full_layout() {
+    use cobev_data::kitti::{self, Precision};
+    use cobev_data::kitti_layout::kitti_calib_for;
+    use cobev_data::rope3d::{self, Rope3dDataset, Rope3dProtocol, Rope3dSplit};
+
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let calib = camera();
+    let mut p2 = kitti::KittiCalib::default();
+    p2.p[2] = kitti_calib_for(&calib).p[2];
+    let row = "car 0 0 1.5 10 20 30 40 1.5 1.8 4.2 1.0 5.0 30.0 1.2\n";
+    let mut all = Vec::new();
+    for (part, list, n) in [("training", "train.txt", 7), ("validation", "val.txt", 3)] {
+        let toks: Vec<String> = (0..n).map(|i| format!("{part}_{i:03}")).collect();
+        for (i, t) in toks.iter().enumerate() {
+            let d = root.join(part);
+            kitti::write_calib(d.join(format!("calib/{t}.txt")), &p2, Precision::Shortest).unwrap();
+            rope3d::write_denorm(d.join(format!("denorm/{t}.txt")), &calib.ground()).unwrap();
+            std::fs::create_dir_all(d.join("label_2")).unwrap();
+            std::fs::write(d.join(format!("label_2/{t}.txt")), row).unwrap();
+            let img_dir = if part == "training" {
+                format!("training-image_2{}", ["a", "b", "c", "d"][i % 4])
+            } else {
+                "validation-image_2".to_string()
+            };
+            // PNG content under a .jpg name, as in the real data.
+            image_io::write_rgb_as(
+                root.join(img_dir).join(format!("{t}.jpg")),
+                &image::RgbImage::new(48, 32),
+                image_io::Encoding::Png,
+            )
+            .unwrap();
+        }
+        rope3d::write_tokens(root.join(part).join(list), &toks).unwrap();
+        all.extend(toks);
+    }
+    let ds = Rope3dDataset::open(root).unwrap();
+    assert_eq!(ds.tokens(), all.as_slice());
+    assert_eq!(ds.training_tokens().len(), 7);
+    assert_eq!(
+        ds.split(Rope3dProtocol::Heterologous, Rope3dSplit::Val, 0),
+        ds.validation_tokens()
+    );
+    let tr = ds.split(Rope3dProtocol::Homologous, Rope3dSplit::Train, 3);
+    let va = ds.split(Rope3dProtocol::Homologous, Rope3dSplit::Val, 3);
+    assert_eq!((tr.len(), va.len()), (7, 3));
+    assert!(tr.iter().all(|t| !va.contains(t)));
+    let classes = cobev_data::sample::ClassList::training(
+        cobev_data::classes::ClassMap::preset("rope3d-train").unwrap(),
+    );
+    for t in &all {
+        let s = ds.sample(t, &classes).unwrap();
+        assert_eq!(s.image.dimensions(), (48, 32));
+        let b = s.objects[0].ego_box.unwrap();
+        assert!((b.h - 1.5).abs() < 1e-12);
+    }
+    assert!(ds
+        .image_path("training_003")
+        .unwrap()
+        .ends_with("training-image_2d/training_003.jpg"));
+}
