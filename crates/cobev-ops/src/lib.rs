@@ -5,5 +5,7 @@
 
 pub mod conv2d;
 pub mod conv3d;
+pub mod dcn;
 pub mod gradcheck;
+pub mod maxpool;
 pub mod voxel_pooling;
