@@ -26,22 +26,37 @@ fn unknown_format(path: &Path) -> DataError {
 /// Decodes an image file to 8-bit RGB (grey, alpha and 16-bit images are converted).
 pub fn read_rgb(path: impl AsRef<Path>) -> Result<RgbImage> {
     let path = path.as_ref();
-    let r = reader(path)?;
-    if r.format().is_none() {
-        return Err(unknown_format(path));
-    }
-    let img = r
-        .decode()
-        .map_err(|e| DataError::invalid(path, format!("corrupt image: {e}")))?;
-    Ok(img.into_rgb8())
+    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+    decode_rgb(&bytes, path)
 }
 
-/// Decodes image bytes already in memory; `path` only names the source in errors.
+/// Decodes image bytes already in memory; `path` only names the source in errors. The format
+/// comes from the content alone. A JPEG must end its last scan with an end-of-image marker:
+/// the decoder fills a truncated file with grey instead of failing, which would silently train
+/// on half-missing images.
 pub fn decode_rgb(bytes: &[u8], path: impl AsRef<Path>) -> Result<RgbImage> {
     let path = path.as_ref();
-    image::load_from_memory(bytes)
+    let format = image::guess_format(bytes).map_err(|_| unknown_format(path))?;
+    if format == ImageFormat::Jpeg && !jpeg_is_complete(bytes) {
+        return Err(DataError::invalid(
+            path,
+            "corrupt image: truncated JPEG (no end-of-image marker after the last scan)",
+        ));
+    }
+    image::load_from_memory_with_format(bytes, format)
         .map(|i| i.into_rgb8())
         .map_err(|e| DataError::invalid(path, format!("corrupt image: {e}")))
+}
+
+/// Whether an EOI marker (FF D9) follows the last start-of-scan marker (FF DA). Neither byte
+/// pair can occur inside entropy-coded data (0xFF is stuffed there), so the last SOS belongs
+/// to the main image even when an EXIF thumbnail precedes it.
+fn jpeg_is_complete(b: &[u8]) -> bool {
+    let last = |m: u8| b.windows(2).rposition(|w| w[0] == 0xFF && w[1] == m);
+    match (last(0xDA), last(0xD9)) {
+        (Some(sos), Some(eoi)) => eoi > sos,
+        _ => false,
+    }
 }
 
 /// Width and height from the image header only (no pixel decoding).
@@ -155,9 +170,8 @@ mod tests {
             .contains("missing.png"));
         let junk = dir.path().join("junk.jpg");
         std::fs::write(&junk, b"hello, not an image").unwrap();
-        // Unrecognised content falls back to the extension's decoder, which rejects it.
         let e = read_rgb(&junk).unwrap_err().to_string();
-        assert!(e.contains("junk.jpg") && e.contains("corrupt image"), "{e}");
+        assert!(e.contains("junk.jpg") && e.contains("not an image"), "{e}");
         let junk = dir.path().join("junk.dat");
         std::fs::write(&junk, b"hello, not an image").unwrap();
         let e = image_size(&junk).unwrap_err().to_string();

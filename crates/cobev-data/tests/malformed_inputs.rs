@@ -1,0 +1,253 @@
+//! Malformed inputs are errors that name the file (and the line or field), never panics.
+
+use std::path::Path;
+
+use cobev_data::dair;
+use cobev_data::image_io;
+use cobev_data::kitti;
+use cobev_data::kitti_layout::KittiLayout;
+use cobev_data::pcd;
+use cobev_data::rope3d::{self, Rope3dDataset};
+use cobev_data::sample::{Dataset, DatasetFormat, DatasetSpec};
+
+const ROW: &str =
+    "car 0 0 4.6186 970.65 592.09 1233.72 874.64 1.0505 1.8402 4.3969 1.0406 1.8877 23.8995 4.6621";
+
+fn write(p: &Path, s: impl AsRef<[u8]>) {
+    std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+    std::fs::write(p, s).unwrap();
+}
+
+/// Asserts that `r` is an error whose message contains every needle.
+fn has<T>(r: cobev_data::Result<T>, needles: &[&str]) {
+    let Err(e) = r else {
+        panic!("expected an error mentioning {needles:?}, got Ok");
+    };
+    let m = e.to_string();
+    for n in needles {
+        assert!(m.contains(n), "`{n}` missing from: {m}");
+    }
+}
+
+#[test]
+fn truncated_label_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("label_2/000003.txt");
+    write(&p, format!("{ROW}\n{}\n", &ROW[..40]));
+    has(
+        kitti::read_labels(&p),
+        &["000003.txt:2", "expected 15 fields"],
+    );
+}
+
+#[test]
+fn non_numeric_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("label_2/000004.txt");
+    write(
+        &p,
+        format!("{ROW}\n{ROW}\n{}\n", ROW.replace("23.8995", "2e")),
+    );
+    has(
+        kitti::read_labels(&p),
+        &["000004.txt:3", "field `z`", "`2e`"],
+    );
+}
+
+#[test]
+fn missing_calib_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    write(&root.join("training/label_2/000000.txt"), ROW);
+    std::fs::create_dir_all(root.join("training/calib")).unwrap();
+    let k = KittiLayout::open(root).unwrap();
+    has(
+        k.calib_with_image_size("000000", (10, 10)),
+        &["calib/000000.txt"],
+    );
+    // Rope3D: a label without its calib.
+    let r = dir.path().join("rope");
+    write(&r.join("label_2/tok.txt"), ROW);
+    let ds = Rope3dDataset::open(&r).unwrap();
+    has(
+        ds.calib_with_image_size("tok", (10, 10)),
+        &["calib/tok.txt"],
+    );
+    // DAIR: a frame whose intrinsics are missing.
+    let d = dir.path().join("dair");
+    dair::write_data_info(
+        d.join(dair::DATA_INFO),
+        &[dair::DataInfoRecord::standard("000001")],
+    )
+    .unwrap();
+    let ds = dair::DairDataset::open(&d).unwrap();
+    has(
+        ds.calib_with_image_size("000001", (10, 10)),
+        &["camera_intrinsic/000001.json"],
+    );
+}
+
+#[test]
+fn nan_in_a_matrix() {
+    let dir = tempfile::tempdir().unwrap();
+    // KITTI calib txt.
+    let p = dir.path().join("calib/000000.txt");
+    write(&p, "P2: 2763.18 0 970.57 0 0 2946.60 nan 0 0 0 1 0\n");
+    has(
+        kitti::read_calib(&p),
+        &["000000.txt:1", "P2[6]", "not finite"],
+    );
+    // DAIR intrinsics (string NaN) and extrinsics (string nan in the rotation).
+    let p = dir.path().join("calib/camera_intrinsic/000000.json");
+    write(
+        &p,
+        r#"{"cam_D": [0, 0, 0, 0, 0], "cam_K": [2000, 0, 960, 0, "NaN", 540, 0, 0, 1]}"#,
+    );
+    has(
+        dair::read_intrinsic(&p),
+        &["000000.json", "cam_K[4]", "not finite"],
+    );
+    let p = dir.path().join("calib/virtuallidar_to_camera/000000.json");
+    write(
+        &p,
+        r#"{"rotation": [[1, 0, 0], [0, "nan", 0], [0, 0, 1]], "translation": [[0], [0], [1]]}"#,
+    );
+    has(
+        dair::read_extrinsic(&p),
+        &["000000.json", "rotation[1][1]", "not finite"],
+    );
+    // A bare NaN token is not JSON at all: a parse error with the line.
+    write(
+        &p,
+        "{\"rotation\": [[1, 0, 0],\n [0, NaN, 0], [0, 0, 1]], \"translation\": [0, 0, 1]}",
+    );
+    has(dair::read_extrinsic(&p), &["000000.json:2", "invalid JSON"]);
+    // denorm.
+    let p = dir.path().join("denorm/tok.txt");
+    write(&p, "-0.01 -0.97 NaN 7.0");
+    has(
+        rope3d::read_denorm(&p),
+        &["tok.txt:1", "field `c`", "not finite"],
+    );
+    // Rope3D extrinsics yaml.
+    let p = dir.path().join("extrinsics/tok.yaml");
+    write(
+        &p,
+        "transform:\n  translation: {x: 1, y: 2, z: .nan}\n  rotation: {w: 1, x: 0, y: 0, z: 0}\n",
+    );
+    has(
+        rope3d::read_extrinsics(&p),
+        &["tok.yaml", "transform.translation.z", "not finite"],
+    );
+}
+
+#[test]
+fn corrupt_jpeg() {
+    let dir = tempfile::tempdir().unwrap();
+    let img = image::RgbImage::from_fn(64, 48, |x, y| image::Rgb([x as u8 * 4, y as u8 * 5, 7]));
+    let good = image_io::encode_rgb(&img, image_io::Encoding::Jpeg(90), "x.jpg").unwrap();
+    // The JPEG header survives, the entropy-coded data is cut off half-way.
+    let p = dir.path().join("image/000000.jpg");
+    write(&p, &good[..good.len() / 2]);
+    has(image_io::read_rgb(&p), &["000000.jpg", "corrupt image"]);
+    // Only the SOI marker.
+    write(&p, [0xFF, 0xD8, 0xFF]);
+    has(image_io::read_rgb(&p), &["000000.jpg"]);
+    // Random bytes.
+    write(&p, [0x13u8; 200]);
+    has(image_io::read_rgb(&p), &["000000.jpg", "not an image"]);
+    // A truncated PNG fails in the decoder.
+    let png = image_io::encode_rgb(&img, image_io::Encoding::Png, "x.png").unwrap();
+    write(&p, &png[..png.len() - 20]);
+    has(image_io::read_rgb(&p), &["000000.jpg", "corrupt image"]);
+}
+
+#[test]
+fn missing_image() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    write(&root.join("label_2/tok.txt"), ROW);
+    write(
+        &root.join("calib/tok.txt"),
+        "P2: 2000 0 960 0 0 2000 540 0 0 0 1 0",
+    );
+    write(&root.join("denorm/tok.txt"), "0 -1 0 6");
+    let ds = Dataset::open(&DatasetSpec::new(DatasetFormat::Rope3d, root, "all")).unwrap();
+    has(ds.load(0), &["image_2/tok.jpg", "image not found"]);
+    has(image_io::read_rgb(root.join("nope.png")), &["nope.png"]);
+}
+
+#[test]
+fn bad_pcd_header() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("velodyne/000000.pcd");
+    let cases: [(&str, &[&str]); 6] = [
+        // SIZE has fewer entries than FIELDS.
+        (
+            "VERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4\nTYPE F F F F\nWIDTH 1\nPOINTS 1\nDATA ascii\n1 2 3 4\n",
+            &["000000.pcd:7", "SIZE 3"],
+        ),
+        // An unknown key.
+        ("VERSION 0.7\nFIELDS x y z\nSIZES 4 4 4\n", &["000000.pcd:3", "unknown header key"]),
+        // A non-integer WIDTH.
+        ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH many\n", &["000000.pcd:4", "WIDTH"]),
+        // No DATA line.
+        ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\n", &["000000.pcd", "no DATA line"]),
+        // No z field.
+        (
+            "FIELDS x y intensity\nSIZE 4 4 4\nTYPE F F F\nWIDTH 0\nDATA binary\n",
+            &["000000.pcd", "no `z` field"],
+        ),
+        // Binary data shorter than announced.
+        (
+            "FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 3\nDATA binary\n123456789",
+            &["000000.pcd", "truncated"],
+        ),
+    ];
+    for (text, needles) in cases {
+        write(&p, text);
+        has(pcd::read_pcd(&p), needles);
+    }
+    // binary_compressed with a corrupt LZF stream.
+    let mut b = b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\nDATA binary_compressed\n".to_vec();
+    b.extend_from_slice(&2u32.to_le_bytes());
+    b.extend_from_slice(&12u32.to_le_bytes());
+    b.extend_from_slice(&[0xE0, 0x05]);
+    write(&p, &b);
+    has(pcd::read_pcd(&p), &["000000.pcd", "binary_compressed"]);
+    // A .bin whose size is not a multiple of 16 bytes.
+    let q = dir.path().join("velodyne/000001.bin");
+    write(&q, [0u8; 20]);
+    has(pcd::read_bin(&q), &["000001.bin", "multiple of 16"]);
+}
+
+#[test]
+fn bad_dair_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join(dair::DATA_INFO);
+    write(
+        &p,
+        r#"[{"image_path": "image/000000.jpg"}, {"pointcloud_path": "v.pcd"}]"#,
+    );
+    has(
+        dair::read_data_info(&p),
+        &["data_info.json", "record 1", "image_path"],
+    );
+    write(
+        &p,
+        r#"[{"image_path": "image/000000.jpg"}, {"image_path": "x/000000.png"}]"#,
+    );
+    has(
+        dair::DairDataset::open(dir.path()),
+        &["data_info.json", "both have frame id `000000`"],
+    );
+    let s = dir.path().join("split.json");
+    write(&s, r#"{"train": ["000000", 1]}"#);
+    has(dair::read_splits(&s), &["split.json:1"]);
+    let e = dir.path().join("e.json");
+    write(
+        &e,
+        r#"{"rotation": [[1, 0, 0], [0, 1, 0]], "translation": [[0], [0], [0]]}"#,
+    );
+    has(dair::read_extrinsic(&e), &["e.json", "rotation", "3×3"]);
+}
