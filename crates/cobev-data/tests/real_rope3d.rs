@@ -189,11 +189,11 @@ fn sample_of_the_demo_frame() {
     let b = car.ego_box.unwrap();
     // datasets.md §2.1: the example car's ego bottom centre is (22.952, −0.992, 0.072).
     assert!((b.bottom_center() - Vec3::new(22.952, -0.992, 0.072)).norm() < 2e-3);
-    // Heading: the row's ry = 4.662 rad ≈ 3π/2, facing the camera's −z … here ego yaw
-    // −π/2 − ry (KITTI heading (cos ry, 0, −sin ry) rotated onto the ground).
+    // Heading: KITTI's (cos ry, 0, −sin ry) put on the ground by the exact tilt; in the Rope3D
+    // ground frame that is ego yaw −π/2 − ry (BEVHeight's π/2 − ry is the reversed heading).
     let want = cobev_data::frames::wrap_angle(-std::f64::consts::FRAC_PI_2 - 4.66214995109);
     assert!(
-        cobev_data::frames::wrap_angle(b.yaw - want).abs() < 0.02,
+        cobev_data::frames::wrap_angle(b.yaw - want).abs() < 1e-9,
         "{}",
         b.yaw
     );

@@ -434,3 +434,31 @@ fn rope3d_full_layout() {
         .unwrap()
         .ends_with("training-image_2d/training_003.jpg"));
 }
+
+proptest::proptest! {
+    /// DAIR label JSON holds arbitrary f64 values bit-exactly (shortest round-trip printing and
+    /// serde_json's `float_roundtrip` parsing).
+    #[test]
+    fn dair_label_floats_round_trip_bit_exact(
+        vals in proptest::collection::vec(proptest::num::f64::NORMAL | proptest::num::f64::SUBNORMAL | proptest::num::f64::ZERO, 12),
+    ) {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("l.json");
+        let o = DairObject {
+            kind: "Car".into(),
+            truncated_state: 2,
+            occluded_state: 1,
+            alpha: vals[0],
+            bbox: [vals[1], vals[2], vals[3], vals[4]],
+            h: vals[5],
+            w: vals[6],
+            l: vals[7],
+            location: Vec3::new(vals[8], vals[9], vals[10]),
+            rotation: vals[11],
+            extra: Default::default(),
+        };
+        dair::write_objects(&p, std::slice::from_ref(&o)).unwrap();
+        let back = dair::read_objects(&p).unwrap();
+        proptest::prop_assert_eq!(back, vec![o]);
+    }
+}
