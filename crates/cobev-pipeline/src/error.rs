@@ -10,6 +10,9 @@ pub enum PipelineError {
     /// A dataset, config or output file problem (names the file, and the line for parse errors).
     #[error(transparent)]
     Data(#[from] DataError),
+    /// The evaluation rejected its inputs or config.
+    #[error(transparent)]
+    Eval(#[from] cobev_eval::EvalError),
     /// A tensor operation failed (shape mismatch, unsupported op…).
     #[error("tensor error: {0}")]
     Candle(#[from] candle_core::Error),

@@ -9,15 +9,25 @@
 //! * [`metrics`]: the JSONL metrics log and the loss-curve PNG.
 //! * [`loader`]: seeded epoch order, augmentation seeds, background batch loading.
 //! * [`train`]: the generic training loop with NaN/inf guard, validation and exact resume.
+//! * [`inference`]: a [`inference::Predictor`] over a split (optionally perturbed), KITTI
+//!   prediction files, frames for the evaluator.
+//! * [`evaluation`]: protocol per dataset, headline numbers, report files.
+//! * [`robustness`]: the paper's calibration-perturbation sweep.
 
 pub mod checkpoint;
 pub mod clip;
 pub mod error;
+pub mod evaluation;
+pub mod inference;
 pub mod init;
 pub mod loader;
 pub mod metrics;
 pub mod optim;
+pub mod robustness;
 pub mod schedule;
 pub mod train;
+
+#[cfg(test)]
+pub(crate) mod testutil;
 
 pub use error::{PipelineError, Result};
