@@ -4,15 +4,16 @@
 //! `[B, O, X′, Y′, Z′]`, with per-axis stride and zero padding (dilation 1, groups 1: all that
 //! CoBEV's 3-D layers use).
 //!
-//! It is a composition of candle ops, so forward and backward both come from candle's verified
-//! `conv2d` (notes/candle.md §2): the `kz` taps along Z are separate batched `conv2d`s over
-//! (X, Y) with Z folded into the batch, summed. Taps whose input would lie entirely in the Z
-//! padding are skipped, and every tap convolves only the Z slices it really reaches, so the
-//! CoBEV cases with few Z cells (Z = 1: the 7³ encoders become one 7×7 conv) cost no more than
-//! the non-zero work. The odd-size stride-2 `conv2d` backward bug of candle 0.11 (notes/candle.md
-//! §1) is avoided by padding the input so both in-plane axes leave the same remainder.
+//! It is a composition of differentiable ops, so its backward is theirs: the `kz` taps along Z
+//! are separate batched 2-D convolutions over (X, Y) with Z folded into the batch
+//! ([`crate::conv2d::conv2d`], the project's fast CPU conv with its own checked backward, or
+//! candle's), summed. Taps whose input would lie entirely in the Z padding are skipped, and
+//! every tap convolves only the Z slices it really reaches, so the CoBEV cases with few Z cells
+//! (Z = 1: the 7³ encoders become one 7×7 conv) cost no more than the non-zero work.
 
 use candle_core::{bail, Result, Tensor};
+
+use crate::conv2d::{conv2d, conv_backend, fast_path_supported, Conv2dParams, ConvBackend};
 
 /// Stride and zero padding per axis (X, Y, Z).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -75,26 +76,17 @@ pub fn conv3d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, cfg: Conv3dConfig) 
     let [px, py, pz] = cfg.padding;
 
     // Z first, so that a run of Z slices is a contiguous block: [Z, B, C, X, Y].
-    let mut xz = x.permute((4, 0, 1, 2, 3))?.contiguous()?;
-
-    // In-plane padding and stride for conv2d. conv2d takes one padding and one stride for both
-    // axes; different values are handled by padding by hand / subsampling the result.
-    let (mut pad2d, stride2d) = if sx == sy { (px, sx) } else { (px, 1) };
-    if px != py {
-        xz = xz.pad_with_zeros(3, px, px)?.pad_with_zeros(4, py, py)?;
-        pad2d = 0;
-    }
-    if stride2d > 1 {
-        // candle's conv2d backward takes the output padding of X for Y too: make both axes
-        // leave the same remainder by appending zeros (the extra output row is cropped below).
-        let rx = (nx + 2 * px - kx) % stride2d;
-        let ry = (ny + 2 * py - ky) % stride2d;
-        if rx < ry {
-            xz = xz.pad_with_zeros(3, 0, ry - rx)?;
-        } else if ry < rx {
-            xz = xz.pad_with_zeros(4, 0, rx - ry)?;
-        }
-    }
+    let xz = x.permute((4, 0, 1, 2, 3))?.contiguous()?;
+    // Stock candle conv2d takes one stride for both axes: with different in-plane strides on
+    // that backend, convolve at stride 1 and subsample.
+    let per_axis_ok =
+        sx == sy || (conv_backend()? == ConvBackend::Fast && fast_path_supported(&xz, w));
+    let plane = Conv2dParams {
+        stride: if per_axis_ok { [sx, sy] } else { [1, 1] },
+        padding: [px, py],
+        dilation: [1, 1],
+        groups: 1,
+    };
 
     let mut out: Option<Tensor> = None;
     for t in 0..kz {
@@ -119,14 +111,10 @@ pub fn conv3d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, cfg: Conv3dConfig) 
         let (_, _, _, hx, hy) = slab.dims5()?;
         let slab = slab.reshape((n * b, c, hx, hy))?;
         let wt = w.narrow(4, t, 1)?.squeeze(4)?.contiguous()?;
-        let y = slab.conv2d(&wt, pad2d, stride2d, 1, 1)?;
-        // Crop the extra row/column the remainder padding may have produced, subsample when the
-        // in-plane strides differ.
-        let y = if sx != sy {
-            subsample(&subsample(&y, 2, sx, ox)?, 3, sy, oy)?
-        } else {
-            y.narrow(2, 0, ox)?.narrow(3, 0, oy)?
-        };
+        let mut y = conv2d(&slab, &wt, None, &plane)?;
+        if !per_axis_ok {
+            y = subsample(&subsample(&y, 2, sx, ox)?, 3, sy, oy)?;
+        }
         let y = y.reshape((n, b, o, ox, oy))?;
         let y = if n == oz {
             y
