@@ -268,3 +268,98 @@ pub fn write_frame(root: impl AsRef<Path>, f: &KittiFrame, precision: Precision)
     }
     Ok(())
 }
+
+/// Exports one DAIR-V2X-I frame into a KITTI-format layout as the BEVHeight/CoBEV converter
+/// does: the image file copied byte for byte to `image_2/{id}.{ext}` (keeping its extension;
+/// the reader accepts `.jpg`), camera labels converted by [`crate::dair::objects_to_kitti`],
+/// the calib of [`kitti_calib_for`], and with `with_points` the cloud as `velodyne/{id}.bin`
+/// with intensity / 255 (as the reference writes it).
+pub fn export_dair_frame(
+    ds: &crate::dair::DairDataset,
+    id: &str,
+    out_root: impl AsRef<Path>,
+    conv: &crate::dair::KittiConversion,
+    with_points: bool,
+) -> Result<()> {
+    let out = out_root.as_ref();
+    let src = ds.image_path(id)?;
+    let calib = ds.calib(id)?;
+    let ext = src.extension().and_then(|e| e.to_str()).unwrap_or("jpg");
+    let bytes = std::fs::read(&src).map_err(|e| DataError::io(&src, e))?;
+    write_atomic(
+        out.join("training/image_2").join(format!("{id}.{ext}")),
+        &bytes,
+    )?;
+    let points = if with_points {
+        let mut p = pcd::read_points(ds.pointcloud_path(id)?)?;
+        for q in &mut p {
+            q[3] /= 255.0;
+        }
+        Some(p)
+    } else {
+        None
+    };
+    write_frame(
+        out,
+        &KittiFrame {
+            id: id.to_string(),
+            image: None,
+            labels: ds.kitti_labels(id, conv)?,
+            calib: kitti_calib_for(&calib),
+            denorm: None,
+            points,
+        },
+        Precision::Shortest,
+    )
+}
+
+/// Exports one Rope3D frame into a KITTI-format layout as BEVHeight's `rope2kitti.py` does,
+/// under the new id `new_id` (the reference numbers train tokens first, then val, `{:06d}`):
+/// the image re-encoded as `image_2/{new_id}.png`; label rows mapped by `class_map` (preset
+/// `rope3d-kitti`: truck and bus → Bus) with unmapped classes dropped, rows with
+/// x + y + z < 1e-8 dropped (in effect the 2D-only rows), truncated > 0 rewritten to 0 and the
+/// alpha > π fix of [`crate::rope3d::fix_angles`]; calib with P2 only plus R0_rect = I and
+/// Tr_velo_to_cam = the inverse of the denorm ground frame; the denorm copied.
+pub fn export_rope3d_frame(
+    ds: &crate::rope3d::Rope3dDataset,
+    token: &str,
+    new_id: &str,
+    out_root: impl AsRef<Path>,
+    class_map: &crate::classes::ClassMap,
+) -> Result<()> {
+    let image = image_io::read_rgb(ds.image_path(token)?)?;
+    let ground = ds.denorm(token)?;
+    let mut calib = kitti::read_calib(ds.calib_path(token)?)?;
+    calib.p = [None, None, calib.p[2], None];
+    calib.r0_rect = Some(nalgebra::Matrix3::identity());
+    let ego2cam = rigid_inverse(&ground.cam2ego());
+    calib.tr_velo_to_cam = Some(ego2cam.fixed_view::<3, 4>(0, 0).into_owned());
+    calib.tr_imu_to_velo = None;
+    let mut labels = Vec::new();
+    for mut o in ds.labels(token)? {
+        let Some(kind) = class_map.get(&o.kind) else {
+            continue;
+        };
+        if o.location.iter().sum::<f64>() < 1e-8 {
+            continue;
+        }
+        o.kind = kind.to_string();
+        if o.truncated > 0.0 {
+            o.truncated = 0.0;
+        }
+        crate::rope3d::fix_angles(&mut o);
+        labels.push(o);
+    }
+    write_frame(
+        out_root,
+        &KittiFrame {
+            id: new_id.to_string(),
+            image: Some(&image),
+            labels,
+            calib,
+            denorm: Some(ground),
+            points: None,
+        },
+        Precision::Shortest,
+    )
+}

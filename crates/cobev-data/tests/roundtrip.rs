@@ -462,3 +462,89 @@ proptest::proptest! {
         proptest::prop_assert_eq!(back, vec![o]);
     }
 }
+
+/// The real Rope3D demo frame exported the rope2kitti way reads back as a KITTI layout whose
+/// ego boxes are the native sample's (same denorm → same ground frame).
+#[test]
+fn rope3d_demo_exports_to_a_kitti_layout() {
+    use cobev_data::classes::ClassMap;
+    use cobev_data::kitti_layout::{export_rope3d_frame, KittiLayout};
+    use cobev_data::rope3d::Rope3dDataset;
+    use cobev_data::sample::ClassList;
+
+    let token = "148711_yz2n151d20211124air_420_1637216135_1637217683_60_obstacle";
+    let ds = Rope3dDataset::open(cobev_data::shared::shared_path("real/rope3d-demo")).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let map = ClassMap::preset("rope3d-kitti").unwrap();
+    export_rope3d_frame(&ds, token, "000000", dir.path(), &map).unwrap();
+    let k = KittiLayout::open(dir.path()).unwrap();
+    let rows = k.labels("000000").unwrap();
+    // Kept: the mapped classes with 3D boxes, car 15, cyclist 2, motorcyclist 2 (the third is
+    // 2D-only), tricyclist 1, pedestrian 2; trafficcone and unknown_unmovable are unmapped.
+    assert_eq!(rows.len(), 22);
+    assert!(rows
+        .iter()
+        .all(|r| r.truncated == 0.0 && r.alpha <= std::f64::consts::PI));
+    let classes = ClassList::from_map(map.clone());
+    let native = ds.sample(token, &ClassList::from_map(map)).unwrap();
+    let exported = k.sample("000000", &classes, false).unwrap();
+    assert_eq!(exported.image, native.image);
+    let native_boxes: Vec<_> = native
+        .objects
+        .iter()
+        .filter(|o| o.class_id.is_some())
+        .filter_map(|o| o.ego_box)
+        .collect();
+    assert_eq!(native_boxes.len(), 22);
+    for (e, n) in exported.objects.iter().zip(&native_boxes) {
+        let e = e.ego_box.unwrap();
+        assert!((e.center - n.center).norm() < 1e-9);
+        // ry may have been recomputed from alpha (fix_angles): equal to label precision.
+        assert!(cobev_data::frames::wrap_angle(e.yaw - n.yaw).abs() < 1e-3);
+    }
+}
+
+#[test]
+fn dair_frame_exports_to_a_kitti_layout() {
+    use cobev_data::dair::{KittiConversion, RyConvention};
+    use cobev_data::kitti_layout::{export_dair_frame, KittiLayout};
+    use cobev_data::pcd;
+
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("dair");
+    let calib = camera();
+    let f = DairFrameFiles::standard("000042", &calib, objects());
+    f.write(&root).unwrap();
+    dair::write_data_info(root.join(dair::DATA_INFO), &[f.record.clone()]).unwrap();
+    image_io::write_rgb(
+        root.join(&f.record.image_path),
+        &image::RgbImage::new(64, 36),
+    )
+    .unwrap();
+    pcd::write_pcd(
+        root.join("velodyne/000042.pcd"),
+        &[[1.0, 2.0, 3.0, 255.0]],
+        pcd::PcdEncoding::Binary,
+    )
+    .unwrap();
+    let ds = DairDataset::open(&root).unwrap();
+    let out = dir.path().join("kitti");
+    let conv = KittiConversion {
+        ry: RyConvention::Geometric,
+        ..Default::default()
+    };
+    export_dair_frame(&ds, "000042", &out, &conv, true).unwrap();
+    let k = KittiLayout::open(&out).unwrap();
+    assert!(k.image_path("000042").ends_with("image_2/000042.jpg"));
+    let c = k.calib("000042").unwrap();
+    assert!((c.cam2ego - calib.cam2ego).abs().max() < 1e-12);
+    let classes = cobev_data::sample::ClassList::from_map(conv.class_map.clone());
+    let s = k.sample("000042", &classes, true).unwrap();
+    assert_eq!(s.points.unwrap(), vec![[1.0, 2.0, 3.0, 1.0]]);
+    // With the geometric ry the export reproduces the native boxes.
+    for (o, n) in s.objects.iter().zip(objects()) {
+        let (e, n) = (o.ego_box.unwrap(), n.ego_box());
+        assert!((e.center - n.center).norm() < 1e-9);
+        assert!(cobev_data::frames::wrap_angle(e.yaw - n.yaw).abs() < 1e-9);
+    }
+}
