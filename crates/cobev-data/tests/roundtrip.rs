@@ -515,7 +515,7 @@ fn dair_frame_exports_to_a_kitti_layout() {
     let calib = camera();
     let f = DairFrameFiles::standard("000042", &calib, objects());
     f.write(&root).unwrap();
-    dair::write_data_info(root.join(dair::DATA_INFO), &[f.record.clone()]).unwrap();
+    dair::write_data_info(root.join(dair::DATA_INFO), std::slice::from_ref(&f.record)).unwrap();
     image_io::write_rgb(
         root.join(&f.record.image_path),
         &image::RgbImage::new(64, 36),
