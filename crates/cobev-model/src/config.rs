@@ -626,7 +626,7 @@ impl HeadConfig {
         }
         in_range("share_conv_channels", self.share_conv_channels, 1, 1024)?;
         in_range("head_conv", self.head_conv, 1, 1024)?;
-        if self.final_kernel % 2 == 0 || !(1..=7).contains(&self.final_kernel) {
+        if self.final_kernel & 1 == 0 || !(1..=7).contains(&self.final_kernel) {
             return Err(ConfigError::new(
                 "final_kernel",
                 self.final_kernel.to_string(),
@@ -797,6 +797,10 @@ impl DecodeConfig {
 pub struct DetectorConfig {
     /// A label for logs and reports.
     pub name: String,
+    /// Which convention the lifting geometry follows: frustum bins, pixel grid, horizon rule of
+    /// the height branch and voxel index rule (frustum.rs, lifting_geometry.rs,
+    /// partial_pillar_pooling.rs). `reference` reproduces the released code bit for bit.
+    pub convention: Convention,
     /// Input size, feature stride, depth and height bins.
     pub frustum: FrustumConfig,
     pub image: ImageConfig,
@@ -817,6 +821,7 @@ impl Default for DetectorConfig {
     fn default() -> Self {
         DetectorConfig {
             name: "cobev".to_string(),
+            convention: Convention::Paper,
             frustum: FrustumConfig::default(),
             image: ImageConfig::default(),
             backbone: ImageBackboneConfig::default(),
@@ -947,6 +952,16 @@ impl DetectorConfig {
     pub fn bev_size(&self) -> (usize, usize) {
         let [nx, ny, _] = self.grid.size();
         (ny, nx)
+    }
+
+    /// Lower x, y corner of the BEV grid and its cell (the head's `pc_range[:2]` and
+    /// `voxel_size · out_size_factor`).
+    pub fn bev_origin_and_cell(&self) -> (f64, f64, f64) {
+        (
+            self.grid.x_bound[0],
+            self.grid.y_bound[0],
+            self.grid.x_bound[2],
+        )
     }
 }
 

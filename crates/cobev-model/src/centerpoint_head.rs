@@ -1,0 +1,243 @@
+//! The CenterPoint detection head (mmdet3d `CenterHead` with `SeparateHead`, as CoBEV and
+//! BEVHeight configure it; architecture.md §5).
+//!
+//! * `shared_conv`: ConvModule 3×3 C_in → 64 (no bias) + BN + ReLU.
+//! * `task_heads.{t}`: one SeparateHead per task with the branches `reg` (2), `height` (1),
+//!   `dim` (3), `rot` (2), optionally `vel` (2), and `heatmap` (n_cls), in that order. Each
+//!   branch is `{name}.0` = ConvModule 3×3 64 → 64 (no bias) + BN + ReLU and `{name}.1` =
+//!   Conv 3×3 64 → out with bias.
+//!
+//! Parameter names are mmdet3d's (`shared_conv.conv.weight`, `shared_conv.bn.running_var`,
+//! `task_heads.0.reg.0.conv.weight`, `task_heads.0.heatmap.1.bias`, …) under the detector's
+//! `head.` prefix. Initialisation as mmdet3d: every conv Kaiming-normal (fan_out, bias 0) except
+//! the heatmap's last conv, which keeps PyTorch's default weight and starts its bias at
+//! `init_bias` (−2.19); BN γ = 1, β = 0 (eps 1e-5, momentum 0.1).
+
+use candle_core::{Module, ModuleT, Result, Tensor};
+use candle_nn::init::Init;
+use candle_nn::VarBuilder;
+
+use crate::config::HeadConfig;
+use crate::nn::{BatchNorm, BatchNormConfig, Conv2d, Conv2dConfig, ConvInit, CountParams};
+
+/// mmcv `ConvModule(conv, bn, relu)` with the names `conv` and `bn`.
+#[derive(Debug, Clone)]
+pub struct ConvModule {
+    pub conv: Conv2d,
+    pub bn: BatchNorm,
+}
+
+impl ConvModule {
+    /// k×k, stride 1, padding k/2, no bias, Kaiming-normal (fan_out) weights.
+    pub fn new(in_c: usize, out_c: usize, k: usize, vb: VarBuilder) -> Result<Self> {
+        let conv = Conv2d::new(
+            in_c,
+            out_c,
+            k,
+            Conv2dConfig::default()
+                .padding(k / 2)
+                .bias(false)
+                .init(ConvInit::KaimingNormalFanOut),
+            vb.pp("conv"),
+        )?;
+        let bn = BatchNorm::new(out_c, BatchNormConfig::default(), vb.pp("bn"))?;
+        Ok(ConvModule { conv, bn })
+    }
+}
+
+impl ModuleT for ConvModule {
+    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.bn.forward_t(&self.conv.forward(x)?, train)?.relu()
+    }
+}
+
+impl CountParams for ConvModule {
+    fn num_params(&self) -> usize {
+        self.conv.num_params() + self.bn.num_params()
+    }
+}
+
+/// One output branch of a SeparateHead: `{name}.0` (ConvModule) then `{name}.1` (Conv).
+#[derive(Debug, Clone)]
+pub struct HeadBranch {
+    pub name: &'static str,
+    pub hidden: ConvModule,
+    pub out: Conv2d,
+}
+
+impl HeadBranch {
+    pub fn out_channels(&self) -> usize {
+        self.out.out_channels()
+    }
+}
+
+impl ModuleT for HeadBranch {
+    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.out.forward(&self.hidden.forward_t(x, train)?)
+    }
+}
+
+impl CountParams for HeadBranch {
+    fn num_params(&self) -> usize {
+        self.hidden.num_params() + self.out.num_params()
+    }
+}
+
+/// The raw outputs of one task, each [B, c, H, W] (logits for the heatmap, log-dims for dim).
+#[derive(Debug, Clone)]
+pub struct TaskOutput {
+    pub reg: Tensor,
+    pub height: Tensor,
+    pub dim: Tensor,
+    pub rot: Tensor,
+    pub vel: Option<Tensor>,
+    pub heatmap: Tensor,
+}
+
+impl TaskOutput {
+    /// The regression maps concatenated in target order (reg, height, dim, rot[, vel]):
+    /// [B, code_size, H, W].
+    pub fn box_maps(&self) -> Result<Tensor> {
+        let mut v = vec![&self.reg, &self.height, &self.dim, &self.rot];
+        if let Some(vel) = &self.vel {
+            v.push(vel);
+        }
+        Tensor::cat(&v, 1)
+    }
+}
+
+/// The outputs of every task.
+#[derive(Debug, Clone)]
+pub struct HeadOutput {
+    pub tasks: Vec<TaskOutput>,
+}
+
+/// mmdet3d `SeparateHead`.
+#[derive(Debug, Clone)]
+pub struct SeparateHead {
+    pub branches: Vec<HeadBranch>,
+}
+
+impl SeparateHead {
+    pub fn new(
+        in_c: usize,
+        n_cls: usize,
+        cfg: &HeadConfig,
+        vb: VarBuilder,
+    ) -> Result<SeparateHead> {
+        let mut outs: Vec<(&'static str, usize)> =
+            vec![("reg", 2), ("height", 1), ("dim", 3), ("rot", 2)];
+        if cfg.velocity {
+            outs.push(("vel", 2));
+        }
+        outs.push(("heatmap", n_cls));
+        let k = cfg.final_kernel;
+        let mut branches = Vec::with_capacity(outs.len());
+        for (name, out_c) in outs {
+            let bvb = vb.pp(name);
+            let hidden = ConvModule::new(in_c, cfg.head_conv, k, bvb.pp(0))?;
+            let last = bvb.pp(1);
+            let conv_cfg = Conv2dConfig::default().padding(k / 2).bias(true);
+            let out = if name == "heatmap" {
+                // Registering the bias first makes the conv pick up this initial value.
+                last.get_with_hints(out_c, "bias", Init::Const(cfg.init_bias))?;
+                Conv2d::new(cfg.head_conv, out_c, k, conv_cfg, last)?
+            } else {
+                Conv2d::new(
+                    cfg.head_conv,
+                    out_c,
+                    k,
+                    conv_cfg.init(ConvInit::KaimingNormalFanOut),
+                    last,
+                )?
+            };
+            branches.push(HeadBranch { name, hidden, out });
+        }
+        Ok(SeparateHead { branches })
+    }
+
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<TaskOutput> {
+        let mut reg = None;
+        let mut height = None;
+        let mut dim = None;
+        let mut rot = None;
+        let mut vel = None;
+        let mut heatmap = None;
+        for b in &self.branches {
+            let y = Some(b.forward_t(x, train)?);
+            match b.name {
+                "reg" => reg = y,
+                "height" => height = y,
+                "dim" => dim = y,
+                "rot" => rot = y,
+                "vel" => vel = y,
+                _ => heatmap = y,
+            }
+        }
+        let missing = || candle_core::Error::Msg("SeparateHead: a branch is missing".into());
+        Ok(TaskOutput {
+            reg: reg.ok_or_else(missing)?,
+            height: height.ok_or_else(missing)?,
+            dim: dim.ok_or_else(missing)?,
+            rot: rot.ok_or_else(missing)?,
+            vel,
+            heatmap: heatmap.ok_or_else(missing)?,
+        })
+    }
+}
+
+impl CountParams for SeparateHead {
+    fn num_params(&self) -> usize {
+        self.branches.num_params()
+    }
+}
+
+/// mmdet3d `CenterHead` (its network part; targets, loss and decoding live in
+/// [`crate::targets`], [`crate::losses`], [`crate::decode`]).
+#[derive(Debug, Clone)]
+pub struct CenterPointHead {
+    pub shared_conv: ConvModule,
+    pub task_heads: Vec<SeparateHead>,
+}
+
+impl CenterPointHead {
+    /// `vb` is the head's root (`head` in the detector): parameters go under `shared_conv` and
+    /// `task_heads.{t}`.
+    pub fn new(in_c: usize, cfg: &HeadConfig, vb: VarBuilder) -> Result<Self> {
+        let shared_conv = ConvModule::new(in_c, cfg.share_conv_channels, 3, vb.pp("shared_conv"))?;
+        let task_heads = cfg
+            .tasks
+            .iter()
+            .enumerate()
+            .map(|(t, classes)| {
+                SeparateHead::new(
+                    cfg.share_conv_channels,
+                    classes.len(),
+                    cfg,
+                    vb.pp("task_heads").pp(t),
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(CenterPointHead {
+            shared_conv,
+            task_heads,
+        })
+    }
+
+    /// `x` [B, C_in, H, W] → per-task outputs at the same resolution.
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<HeadOutput> {
+        let s = self.shared_conv.forward_t(x, train)?;
+        let tasks = self
+            .task_heads
+            .iter()
+            .map(|h| h.forward_t(&s, train))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(HeadOutput { tasks })
+    }
+}
+
+impl CountParams for CenterPointHead {
+    fn num_params(&self) -> usize {
+        self.shared_conv.num_params() + self.task_heads.num_params()
+    }
+}
