@@ -15,8 +15,12 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// AP by object distance or camera height on prediction/GT folders (JSON + PNG).
+    Analyze(cmd::analyze::Args),
     /// Print the class mappings of the DAIR-V2X-I and Rope3D benchmarks.
     Classes(cmd::classes::Args),
+    /// Evaluate KITTI-format prediction folders with a benchmark's protocol.
+    Eval(cmd::eval::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -28,6 +32,8 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
+        Command::Analyze(a) => cmd::analyze::run(a),
         Command::Classes(a) => cmd::classes::run(a),
+        Command::Eval(a) => cmd::eval::run(a),
     }
 }

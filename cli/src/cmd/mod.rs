@@ -1,1 +1,3 @@
+pub mod analyze;
 pub mod classes;
+pub mod eval;

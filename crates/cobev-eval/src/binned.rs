@@ -591,7 +591,7 @@ impl BinnedResult {
     pub fn table(&self, sel: &ApSelect) -> String {
         use std::fmt::Write as _;
         let mut s = String::new();
-        let _ = write!(s, "{:>9} {:>9} {:>7}", "centre", "range", "frames");
+        let _ = write!(s, "{:>9} {:>17} {:>7}", "centre", "bin", "frames");
         for c in &self.classes {
             let _ = write!(s, " {:>8} {:>9}", format!("n_{c}"), format!("AP_{c}"));
         }
@@ -602,8 +602,10 @@ impl BinnedResult {
         for b in &self.bins {
             let _ = write!(
                 s,
-                "{:>9.3} {:>4.2}-{:<4.2} {:>7}",
-                b.centre, b.lo, b.hi, b.num_frames
+                "{:>9.3} {:>17} {:>7}",
+                b.centre,
+                format!("[{:.2}, {:.2})", b.lo, b.hi),
+                b.num_frames
             );
             for c in 0..self.classes.len() {
                 let d = b.ap.difficulties.iter().position(|x| *x == sel.difficulty);
