@@ -3,7 +3,10 @@
 
 use std::path::{Path, PathBuf};
 
+use cobev_data::frames::transform_point;
 use cobev_data::sample::DatasetFormat;
+use cobev_eval::binned::DistanceMeasure;
+use cobev_eval::kitti_ap::{evaluate_ap, prepare_frames, FrameScope};
 use cobev_eval::{EvalConfig, EvalResult, FrameLabels, Protocol};
 use serde::{Deserialize, Serialize};
 
@@ -78,6 +81,109 @@ pub fn evaluate(frames: &[FrameLabels], cfg: &EvalConfig) -> Result<EvalResult> 
     Ok(cobev_eval::evaluate(frames, cfg)?)
 }
 
+/// A distance band `[lo, hi)` in metres (`--range 0-100`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RangeBand {
+    pub lo: f64,
+    pub hi: f64,
+    pub measure: DistanceMeasure,
+}
+
+impl RangeBand {
+    /// Parses `LO-HI` (metres, LO < HI).
+    pub fn parse(s: &str, measure: DistanceMeasure) -> Result<Self> {
+        let bad = || {
+            PipelineError::invalid(format!(
+                "`--range` = {s:?}: expected LO-HI in metres with 0 ≤ LO < HI (e.g. 0-100)"
+            ))
+        };
+        let (a, b) = s.split_once('-').ok_or_else(bad)?;
+        let lo: f64 = a.trim().parse().map_err(|_| bad())?;
+        let hi: f64 = b.trim().parse().map_err(|_| bad())?;
+        if !(lo.is_finite() && hi.is_finite() && lo >= 0.0 && lo < hi) {
+            return Err(bad());
+        }
+        Ok(RangeBand { lo, hi, measure })
+    }
+
+    /// The distance of a camera-frame bottom centre by this band's measure (the measures of
+    /// `cobev_eval::binned`; the ego-frame ones need the frame's camera→ego transform).
+    pub fn distance(&self, f: &FrameLabels, loc: &[f64; 3]) -> Result<f64> {
+        Ok(match self.measure {
+            DistanceMeasure::Camera => (loc[0] * loc[0] + loc[2] * loc[2]).sqrt(),
+            m => {
+                let c2e = f.cam2ego.as_ref().ok_or_else(|| {
+                    PipelineError::invalid(format!(
+                        "frame {}: the `{}` distance needs the camera→ego transform",
+                        f.id,
+                        m.name()
+                    ))
+                })?;
+                let p = transform_point(c2e, &(*loc).into());
+                if m == DistanceMeasure::EgoX {
+                    p.x
+                } else {
+                    (p.x * p.x + p.y * p.y).sqrt()
+                }
+            }
+        })
+    }
+
+    pub fn contains(&self, d: f64) -> bool {
+        d >= self.lo && d < self.hi
+    }
+}
+
+/// Evaluates only the objects in a distance band, with the rule of the binned analysis: a GT
+/// outside the band is ignored (neither missed nor a match target), a prediction outside it is
+/// dropped. The Rope3D similarity terms (if any) are computed on the objects inside the band.
+pub fn evaluate_in_range(
+    frames: &[FrameLabels],
+    cfg: &EvalConfig,
+    band: &RangeBand,
+) -> Result<EvalResult> {
+    let mut scopes = Vec::with_capacity(frames.len());
+    let mut inside = Vec::with_capacity(frames.len());
+    for f in frames {
+        let flag = |o: &cobev_data::kitti::KittiObject| -> Result<bool> {
+            Ok(band.contains(band.distance(f, &o.location)?))
+        };
+        let gt: Vec<bool> = f.gt.iter().map(flag).collect::<Result<_>>()?;
+        let dt: Vec<bool> = f.pred.iter().map(flag).collect::<Result<_>>()?;
+        let mut g = f.clone();
+        g.gt =
+            f.gt.iter()
+                .zip(&gt)
+                .filter(|p| *p.1)
+                .map(|p| p.0.clone())
+                .collect();
+        g.pred = f
+            .pred
+            .iter()
+            .zip(&dt)
+            .filter(|p| *p.1)
+            .map(|p| p.0.clone())
+            .collect();
+        inside.push(g);
+        scopes.push(FrameScope { gt, dt });
+    }
+    let mut r = cobev_eval::evaluate(&inside, cfg)?;
+    let prepared = prepare_frames(frames, cfg)?;
+    r.ap = evaluate_ap(&prepared, cfg, None, Some(&scopes), r.ap.aos_computed);
+    if let Some(rc) = &cfg.rope3d {
+        let mut w = Vec::new();
+        r.rope_scores = cobev_eval::rope3d::rope_scores(&r.ap, &r.similarity, rc, &mut w);
+        r.warnings.extend(w);
+    }
+    r.warnings.push(format!(
+        "range {}–{} m ({} distance): GT outside ignored, predictions outside dropped",
+        band.lo,
+        band.hi,
+        band.measure.name()
+    ));
+    Ok(r)
+}
+
 /// Writes `eval.json` (the `cobev_eval` JSON document) and `eval.txt` (the printed tables)
 /// under `dir`; returns their paths.
 pub fn write_report(r: &EvalResult, dir: &Path) -> Result<(PathBuf, PathBuf)> {
@@ -87,4 +193,43 @@ pub fn write_report(r: &EvalResult, dir: &Path) -> Result<(PathBuf, PathBuf)> {
     cobev_data::error::write_atomic(&json, text.as_bytes())?;
     cobev_data::error::write_atomic(&txt, r.table().as_bytes())?;
     Ok((json, txt))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::inference::{run_inference, InferOptions};
+    use crate::testutil::{open, write_dair, Oracle};
+
+    #[test]
+    fn range_bands_split_the_objects() {
+        let dir = tempfile::tempdir().unwrap();
+        write_dair(dir.path(), 16).unwrap();
+        let ds = open(dir.path(), "val");
+        let opts = InferOptions {
+            progress: false,
+            ..Default::default()
+        };
+        let frames = run_inference(&ds, &Oracle::new(dir.path(), false), &opts)
+            .unwrap()
+            .frames;
+        let cfg = EvalConfig::dair_v2x_i();
+        // The fixture's cars are 11–17.5 m ahead (ego x).
+        let near = RangeBand::parse("0-100", DistanceMeasure::EgoX).unwrap();
+        let r = evaluate_in_range(&frames, &cfg, &near).unwrap();
+        assert_eq!(headline_ap(&r, "Car", "moderate"), Some(100.0));
+        assert_eq!(r.num_gt_lines, 48);
+        let far = RangeBand::parse("100-200", DistanceMeasure::EgoX).unwrap();
+        let r = evaluate_in_range(&frames, &cfg, &far).unwrap();
+        assert_eq!(r.num_gt_lines, 0);
+        assert_eq!(r.ap.counts[0][1].num_valid_gt, 0);
+        // A band that cuts through the cars: the far ones are ignored, not missed.
+        let cut = RangeBand::parse("0-13", DistanceMeasure::EgoX).unwrap();
+        let r = evaluate_in_range(&frames, &cfg, &cut).unwrap();
+        assert!(r.num_gt_lines > 0 && r.num_gt_lines < 48);
+        for bad in ["100", "5-5", "-3-4", "a-b", "10-nan"] {
+            let e = RangeBand::parse(bad, DistanceMeasure::Camera).unwrap_err();
+            assert!(e.to_string().contains("--range"), "{bad}: {e}");
+        }
+    }
 }

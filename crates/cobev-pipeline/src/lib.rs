@@ -13,7 +13,9 @@
 //!   prediction files, frames for the evaluator.
 //! * [`evaluation`]: protocol per dataset, headline numbers, report files.
 //! * [`robustness`]: the paper's calibration-perturbation sweep.
+//! * [`analysis`]: range- and camera-height-binned AP of one or several models on one figure.
 
+pub mod analysis;
 pub mod checkpoint;
 pub mod clip;
 pub mod error;
