@@ -13,10 +13,12 @@
 //! The stem's 3×3/2 max-pool is `cobev_ops::maxpool` (candle's has no padding and a wrong
 //! backward).
 
+use crate::nn::weights::{load_tensors, LoadOptions, WeightsError, WeightsReport};
 use crate::nn::{BatchNorm, BatchNormConfig, Conv2d, Conv2dConfig, ConvInit, CountParams};
-use candle_core::{bail, Module, ModuleT, Result, Tensor};
-use candle_nn::VarBuilder;
+use candle_core::{bail, Device, Module, ModuleT, Result, Tensor};
+use candle_nn::{VarBuilder, VarMap};
 use cobev_ops::maxpool::{max_pool2d, MaxPool2dConfig};
+use std::path::Path;
 
 /// Residual block type.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -571,4 +573,28 @@ impl CountParams for ResNet {
     fn num_params(&self) -> usize {
         self.conv1.num_params() + self.bn1.num_params() + self.layers.num_params()
     }
+}
+
+/// Loads a torchvision ResNet checkpoint converted by `scripts/convert_torchvision_resnet.py`
+/// into the backbone variables under `model_prefix` (e.g. `"img_backbone."`, or `""` for a
+/// bare [`ResNet`]). Every backbone variable must be in the file with its shape; a classifier
+/// head (`fc.*`) in the file is ignored, any other extra key is an error. The error names every
+/// missing, unexpected and mis-shaped key.
+pub fn load_torchvision_weights(
+    varmap: &VarMap,
+    path: impl AsRef<Path>,
+    model_prefix: &str,
+) -> std::result::Result<WeightsReport, WeightsError> {
+    let path = path.as_ref();
+    let mut tensors =
+        candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| WeightsError::Read {
+            path: path.to_path_buf(),
+            source: Box::new(e),
+        })?;
+    tensors.retain(|k, _| !k.starts_with("fc."));
+    let opts = LoadOptions {
+        model_prefix: model_prefix.to_string(),
+        ..LoadOptions::default()
+    };
+    load_tensors(varmap, &tensors, &opts, &path.display().to_string())
 }

@@ -242,3 +242,50 @@ fn tiny_resnets_gradcheck() {
         );
     }
 }
+
+/// A converted torchvision file (with its `fc` head) loads under a prefix; any other extra key
+/// is refused by name.
+#[test]
+fn torchvision_loader_ignores_fc_and_names_extra_keys() {
+    use cobev_model::backbone::load_torchvision_weights;
+    let dev = Device::Cpu;
+    let mut file = load("resnet/weights.safetensors");
+    file.insert(
+        "fc.weight".into(),
+        Tensor::zeros((10, 512), DType::F32, &dev).unwrap(),
+    );
+    file.insert(
+        "fc.bias".into(),
+        Tensor::zeros(10, DType::F32, &dev).unwrap(),
+    );
+    let dir = std::env::temp_dir().join(format!("cobev-tv-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("r18.safetensors");
+    candle_core::safetensors::save(&file, &path).unwrap();
+    let vm = VarMap::new();
+    let net = ResNet::new(
+        resnet18_two_stages(),
+        VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("img_backbone"),
+    )
+    .unwrap();
+    let rep = load_torchvision_weights(&vm, &path, "img_backbone.").unwrap();
+    assert_eq!(rep.matched.len(), vm.all_vars().len());
+    let x = get(&load("resnet/inputs.safetensors"), "x").clone();
+    let y = net.forward_t(&x, false).unwrap();
+    let want = get(&load("resnet/outputs.safetensors"), "layer2").clone();
+    assert!(max_rel_diff(&y[1], &want) < 1e-4);
+
+    file.insert(
+        "foo.bar".into(),
+        Tensor::zeros(3, DType::F32, &dev).unwrap(),
+    );
+    candle_core::safetensors::save(&file, &path).unwrap();
+    let msg = load_torchvision_weights(&vm, &path, "img_backbone.")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("foo.bar") && !msg.contains("fc.weight"),
+        "{msg}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
