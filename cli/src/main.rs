@@ -17,6 +17,8 @@ struct Cli {
 enum Command {
     /// AP by object distance or camera height on prediction/GT folders (JSON + PNG).
     Analyze(cmd::analyze::Args),
+    /// Time stock candle's convolutions against the project's, side by side (R50 shapes).
+    Bench(cmd::bench::Args),
     /// Print the class mappings of the DAIR-V2X-I and Rope3D benchmarks.
     Classes(cmd::classes::Args),
     /// Evaluate KITTI-format prediction folders with a benchmark's protocol.
@@ -33,6 +35,7 @@ fn main() -> anyhow::Result<()> {
         .init();
     match Cli::parse().command {
         Command::Analyze(a) => cmd::analyze::run(a),
+        Command::Bench(a) => cmd::bench::run(a),
         Command::Classes(a) => cmd::classes::run(a),
         Command::Eval(a) => cmd::eval::run(a),
     }

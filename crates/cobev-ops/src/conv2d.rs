@@ -18,6 +18,7 @@
 //! CPU tensors of f32/f64; other devices (CUDA keeps cuDNN/cuBLAS) and dtypes go to stock
 //! candle, through [`conv2d_candle`], which sidesteps candle's stride-2 backward bug.
 
+pub mod bench;
 pub mod gemm;
 mod im2col;
 mod kernels;
@@ -314,11 +315,12 @@ pub fn conv2d_fast(
     }
 }
 
-/// Stock candle's conv2d, made safe to differentiate: candle's backward takes the stride
-/// remainder of H for W too and fails (notes/candle.md §1) unless both agree, so the smaller
-/// remainder's axis gets extra zero rows/columns at its far end, which changes neither the
-/// output nor the gradient. Unequal paddings are applied by hand; candle has one stride and one
-/// dilation for both axes, so unequal ones are an error here.
+/// Stock candle's conv2d, made safe to differentiate and given per-axis parameters:
+/// - candle's backward takes the stride remainder of H for W too and fails (notes/candle.md §1)
+///   unless both agree, so the smaller remainder's axis gets extra zero rows/columns at its far
+///   end, which changes neither the output nor the gradient;
+/// - unequal paddings are applied by hand; unequal strides run at stride 1 and subsample;
+///   unequal dilations are built into the kernel (zeros between the taps).
 pub fn conv2d_candle(
     x: &Tensor,
     w: &Tensor,
@@ -327,11 +329,8 @@ pub fn conv2d_candle(
 ) -> Result<Tensor> {
     let geom = p.geom(x.dims(), w.dims())?;
     check_bias(bias, geom.o, x)?;
-    if p.stride[0] != p.stride[1] || p.dilation[0] != p.dilation[1] {
-        bail!("stock candle conv2d takes one stride and one dilation for both axes, got {p:?}");
-    }
-    let (s, d) = (p.stride[0], p.dilation[0]);
     let mut x = x.clone();
+    let mut w = w.clone();
     let mut pad = p.padding[0];
     if p.padding[0] != p.padding[1] {
         x = x
@@ -339,21 +338,64 @@ pub fn conv2d_candle(
             .pad_with_zeros(3, p.padding[1], p.padding[1])?;
         pad = 0;
     }
+    let mut d = p.dilation[0];
+    if p.dilation[0] != p.dilation[1] {
+        w = dilate_kernel(&dilate_kernel(&w, 2, p.dilation[0])?, 3, p.dilation[1])?;
+        d = 1;
+    }
+    let (_, _, kh, kw) = w.dims4()?;
+    let s = if p.stride[0] == p.stride[1] {
+        p.stride[0]
+    } else {
+        1
+    };
     if s > 1 {
         let (_, _, h, wi) = x.dims4()?;
         let rem = |n: usize, k: usize| (n + 2 * pad - d * (k - 1) - 1) % s;
-        let (rh, rw) = (rem(h, geom.kh), rem(wi, geom.kw));
+        let (rh, rw) = (rem(h, kh), rem(wi, kw));
         if rh < rw {
             x = x.pad_with_zeros(2, 0, rw - rh)?;
         } else if rw < rh {
             x = x.pad_with_zeros(3, 0, rh - rw)?;
         }
     }
-    let y = x.conv2d(w, pad, s, d, p.groups)?;
+    let mut y = x.conv2d(&w, pad, s, d, p.groups)?;
+    if s == 1 {
+        y = subsample(&y, 2, p.stride[0], geom.oh)?;
+        y = subsample(&y, 3, p.stride[1], geom.ow)?;
+    }
     match bias {
         None => Ok(y),
         Some(b) => y.broadcast_add(&b.reshape((1, geom.o, 1, 1))?),
     }
+}
+
+/// The kernel with `d − 1` zeros between its taps along `dim` (dilation folded in).
+fn dilate_kernel(w: &Tensor, dim: usize, d: usize) -> Result<Tensor> {
+    let k = w.dim(dim)?;
+    if d == 1 || k == 1 {
+        return Ok(w.clone());
+    }
+    // [.., k, ..] → [.., k, d, ..] with the taps at offset 0 → [.., k·d, ..] → first (k−1)·d+1.
+    let taps = w.unsqueeze(dim + 1)?;
+    let mut zshape = taps.dims().to_vec();
+    zshape[dim + 1] = d - 1;
+    let zeros = Tensor::zeros(zshape, w.dtype(), w.device())?;
+    let mut merged = w.dims().to_vec();
+    merged[dim] = k * d;
+    Tensor::cat(&[&taps, &zeros], dim + 1)?
+        .reshape(merged)?
+        .narrow(dim, 0, (k - 1) * d + 1)
+}
+
+/// Every `stride`-th element of `dim`, `len` of them (differentiable through index_select).
+fn subsample(x: &Tensor, dim: usize, stride: usize, len: usize) -> Result<Tensor> {
+    if stride == 1 {
+        return x.narrow(dim, 0, len);
+    }
+    let ids: Vec<u32> = (0..len).map(|j| (j * stride) as u32).collect();
+    x.contiguous()?
+        .index_select(&Tensor::new(ids.as_slice(), x.device())?, dim)
 }
 
 /// `conv_transpose2d(x, w) (+ bias)` through the process-wide backend ([`conv_backend`]).

@@ -323,7 +323,6 @@ fn candle_fallback_matches_f64_loops() {
     let cases: Vec<Case> = fixed_cases()
         .into_iter()
         .chain(random_cases(10, 13))
-        .filter(|c| c.p.stride[0] == c.p.stride[1] && c.p.dilation[0] == c.p.dilation[1])
         .collect();
     check_all(&cases, DType::F32, 1e-4, conv2d_candle, "candle");
     check_all(&cases, DType::F64, 1e-12, conv2d_candle, "candle");

@@ -20,7 +20,6 @@ use super::gemm::{gemm, Float, MatMut, MatRef};
 use super::im2col::{col2im_add, im2col};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::OnceLock;
 
 /// Shapes and hyper-parameters of one 2-D convolution, input `[n, c, h, w]`, weight
 /// `[o, c/groups, kh, kw]`, output `[n, o, oh, ow]`.
@@ -78,41 +77,40 @@ impl<T> SyncPtr<T> {
     }
 }
 
-/// Bytes of one im2col tile (`rows × tile` elements). Chosen by measurement
-/// (docs/performance.md): a few hundred KiB keeps the tile in the core's 2 MiB L2 next to the
-/// GEMM's packed panels; the GEMM blocks its own loops, so the exact value matters little.
-/// `COBEV_CONV_TILE_KIB` overrides it (for tuning only).
-fn tile_budget_bytes() -> usize {
-    static BUDGET: OnceLock<usize> = OnceLock::new();
-    *BUDGET.get_or_init(|| {
-        std::env::var("COBEV_CONV_TILE_KIB")
-            .ok()
-            .and_then(|v| v.parse::<usize>().ok())
-            .filter(|&k| k > 0)
-            .unwrap_or(512)
-            * 1024
-    })
-}
+/// Output pixels per tile of each pass, chosen by measurement (`cobev bench --passes
+/// --tile-px N`, docs/performance.md): single-threaded on the R50 shapes, 256-pixel tiles were
+/// best for the forward and grad-weight (the column tile, `C·kh·kw × 256`, stays within the
+/// 2 MiB L2 for up to 512 channels, and for grad-weight the dW block is revisited per tile
+/// anyway), while grad-input preferred 1024 (its GEMM re-packs the weight block per tile, and
+/// the dilated ASPP convs' scattered col2im ran 1.3–1.7× faster than with 128–256). Pointwise
+/// convs (no im2col) prefer longer tiles too.
+const FWD_TILE: usize = 256;
+const DGRAD_TILE: usize = 1024;
+const WGRAD_TILE: usize = 256;
+const POINTWISE_TILE: usize = 1024;
+/// Upper bound of one column buffer, so a huge `C·kh·kw` can't blow the memory.
+const MAX_COL_BYTES: usize = 16 << 20;
 
 /// Forced tile length in output pixels (0: automatic); see [`set_tile_pixels_override`].
 static TILE_OVERRIDE: AtomicUsize = AtomicUsize::new(0);
 
-/// Forces every tile to `pixels` output pixels (0 restores the automatic choice). For tests:
-/// tiny tiles make every tile boundary cross output rows. Results don't depend on it beyond
-/// float rounding.
+/// Forces every tile to `pixels` output pixels (0 restores the automatic choice). For tests
+/// (tiny tiles make every tile boundary cross output rows) and tuning. Results don't depend on
+/// it beyond float rounding.
 pub fn set_tile_pixels_override(pixels: usize) {
     TILE_OVERRIDE.store(pixels, Ordering::Relaxed);
 }
 
-/// Output pixels per tile for a column buffer of `rows` rows: the budget, at least 64 pixels
-/// (so the GEMM's N stays efficient), at most the whole map, a multiple of 16 (AVX-512 lanes).
-fn tile_len<T>(rows: usize, pixels: usize) -> usize {
+/// Output pixels per tile: `target`, shrunk (to a multiple of 16, at least 16) if a column
+/// buffer of `rows` rows would exceed [`MAX_COL_BYTES`], at most the whole map.
+fn tile_len<T>(target: usize, rows: usize, pixels: usize) -> usize {
     let forced = TILE_OVERRIDE.load(Ordering::Relaxed);
-    if forced > 0 {
-        return forced.min(pixels).max(1);
-    }
-    let per_pixel = rows.max(1) * std::mem::size_of::<T>();
-    let t = (tile_budget_bytes() / per_pixel).clamp(64, 8192) / 16 * 16;
+    let t = if forced > 0 {
+        forced
+    } else {
+        let cap = MAX_COL_BYTES / (rows.max(1) * std::mem::size_of::<T>());
+        target.min(cap / 16 * 16).max(16)
+    };
     t.min(pixels).max(1)
 }
 
@@ -130,7 +128,12 @@ pub(crate) fn forward<T: Float>(g: &Geom, x: &[T], w: &[T], bias: Option<&[T]>) 
     if y.is_empty() {
         return y;
     }
-    let tile = tile_len::<T>(g.c * g.kh * g.kw, p);
+    let target = if g.pointwise() {
+        POINTWISE_TILE
+    } else {
+        FWD_TILE
+    };
+    let tile = tile_len::<T>(target, g.c * g.kh * g.kw, p);
     let ntiles = p.div_ceil(tile);
     let y_ptr = SyncPtr(y.as_mut_ptr());
     (0..g.n * ntiles)
@@ -167,13 +170,19 @@ pub(crate) fn forward<T: Float>(g: &Geom, x: &[T], w: &[T], bias: Option<&[T]>) 
     y
 }
 
-/// Input channels per grad-input work item: a divisor of `c/groups`, small enough to give the
-/// cores about 4 items each (load balance on a busy machine), as large as that allows (the
-/// GEMM's M is `block · kh · kw`).
-fn channel_block(cg: usize, other_items: usize) -> usize {
-    let want_blocks = (4 * rayon::current_num_threads()).div_ceil(other_items.max(1));
-    let max_cb = cg.div_ceil(want_blocks.max(1)).max(1);
-    (1..=max_cb).rev().find(|&d| cg.is_multiple_of(d)).unwrap_or(1)
+/// Input channels per grad-input work item: a divisor of `c/groups`, small enough to give each
+/// core about 2 items (load balance on a busy machine), but with at least ~256 GEMM rows
+/// (`block · kh · kw`) where the group allows, since every block re-reads the whole `dY`.
+fn channel_block(cg: usize, taps: usize, other_items: usize) -> usize {
+    let want_blocks = (2 * rayon::current_num_threads()).div_ceil(other_items.max(1));
+    let max_cb = cg
+        .div_ceil(want_blocks.max(1))
+        .max(256usize.div_ceil(taps))
+        .clamp(1, cg.max(1));
+    (1..=max_cb)
+        .rev()
+        .find(|&d| cg.is_multiple_of(d))
+        .unwrap_or(1)
 }
 
 /// `dx = ∂(Σ y·dy)/∂x`, `[n, c, h, w]`; `dy` is `[n, o, oh, ow]`.
@@ -184,10 +193,14 @@ pub(crate) fn grad_input<T: Float>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
     if dx.is_empty() {
         return dx;
     }
-    let cb = channel_block(cg, g.n * g.groups);
+    if g.pointwise() {
+        pointwise_grad_input(g, dy, w, &mut dx);
+        return dx;
+    }
+    let cb = channel_block(cg, taps, g.n * g.groups);
     let bpg = cg / cb;
     let m = cb * taps;
-    let tile = tile_len::<T>(m, p);
+    let tile = tile_len::<T>(DGRAD_TILE, m, p);
     dx.par_chunks_mut(cb * plane).enumerate().for_each_init(
         Vec::new,
         |dcol: &mut Vec<T>, (item, dx_blk)| {
@@ -200,15 +213,6 @@ pub(crate) fn grad_input<T: Float>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
             // Rows cl0·taps.. of W_gᵀ (kg × og): the taps of this block's channels.
             let wt = MatRef::new(&w[gi * og * kg + cl0 * taps..], m, og, 1, kg);
             let dy_g = &dy[(n * g.o + gi * og) * p..(n * g.o + (gi + 1) * og) * p];
-            if g.pointwise() {
-                gemm(
-                    MatMut::row_major(dx_blk, cb, p, p),
-                    false,
-                    wt,
-                    MatRef::row_major(dy_g, og, p, p),
-                );
-                return;
-            }
             let c0 = gi * cg + cl0;
             for t in 0..p.div_ceil(tile) {
                 let (t0, len) = tile_range(t, tile, p);
@@ -226,14 +230,41 @@ pub(crate) fn grad_input<T: Float>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
     dx
 }
 
+/// Grad-input of a pointwise conv: `dX_g[:, tile] = W_gᵀ · dY_g[:, tile]` straight into `dx`,
+/// parallel over (image, tile) like the forward (no col2im, so tiles never overlap).
+fn pointwise_grad_input<T: Float>(g: &Geom, dy: &[T], w: &[T], dx: &mut [T]) {
+    let (p, og, cg) = (g.out_pixels(), g.og(), g.cg());
+    let tile = tile_len::<T>(POINTWISE_TILE, g.o, p);
+    let ntiles = p.div_ceil(tile);
+    let dx_ptr = SyncPtr(dx.as_mut_ptr());
+    (0..g.n * ntiles).into_par_iter().for_each(|item| {
+        let (n, (t0, len)) = (item / ntiles, tile_range(item % ntiles, tile, p));
+        for gi in 0..g.groups {
+            let wt = MatRef::row_major(&w[gi * og * cg..(gi + 1) * og * cg], og, cg, cg).t();
+            let dy_t = MatRef::new(&dy[(n * g.o + gi * og) * p + t0..], og, len, p, 1);
+            // SAFETY: item (n, tile) is the only writer of columns t0..t0+len of image n's
+            // rows of `dx`, which outlives the parallel loop.
+            let c = unsafe {
+                MatMut::from_raw(
+                    dx_ptr.get().add((n * g.c + gi * cg) * p + t0),
+                    cg,
+                    len,
+                    p,
+                    1,
+                )
+            };
+            gemm(c, false, wt, dy_t);
+        }
+    });
+}
+
 /// `dw = ∂(Σ y·dy)/∂w`, `[o, c/groups, kh, kw]`.
 pub(crate) fn grad_weight<T: Float>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
     let (p, kg, og, cg) = (g.out_pixels(), g.kg(), g.og(), g.cg());
     let img = g.c * g.in_pixels();
     let wlen = g.o * kg;
-    // The tile is the GEMM's inner dimension here: the larger, the fewer passes over dW.
-    let tile = tile_len::<T>(g.c * g.kh * g.kw, p);
-    let ntiles = p.div_ceil(tile.max(1));
+    let tile = tile_len::<T>(WGRAD_TILE, g.c * g.kh * g.kw, p);
+    let ntiles = p.div_ceil(tile);
     let items = g.n * ntiles;
     if items == 0 || wlen == 0 {
         return vec![T::ZERO; wlen];
