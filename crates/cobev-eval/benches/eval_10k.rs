@@ -159,7 +159,7 @@ fn main() {
     let prepared = cobev_eval::kitti_ap::prepare_frames(&frames, &cfg).unwrap();
     let prep_s = t.elapsed().as_secs_f64();
     let t = Instant::now();
-    let _ = cobev_eval::kitti_ap::evaluate_ap(&prepared, &cfg, None, None, true);
+    let _ = cobev_eval::kitti_ap::evaluate_ap(&prepared, &cfg, None, None, true).unwrap();
     let ap_s = t.elapsed().as_secs_f64();
     println!("in-memory evaluate (DAIR-V2X-I protocol, R40+R11, AOS): best of 3 = {best:.3} s");
     println!("  of which: overlaps (prepare_frames) {prep_s:.3} s, AP passes {ap_s:.3} s");

@@ -349,7 +349,7 @@ pub fn analyze(frames: &[FrameLabels], cfg: &EvalConfig, spec: &BinSpec) -> Resu
                         FrameScope { gt, dt }
                     })
                     .collect();
-                (evaluate_ap(&prepared, cfg, None, Some(&scopes), aos), nf)
+                (evaluate_ap(&prepared, cfg, None, Some(&scopes), aos)?, nf)
             }
             BinBy::Height => {
                 let subset: Vec<usize> = (0..frames.len())
@@ -368,7 +368,7 @@ pub fn analyze(frames: &[FrameLabels], cfg: &EvalConfig, spec: &BinSpec) -> Resu
                     }
                 }
                 let n = subset.len();
-                (evaluate_ap(&prepared, cfg, Some(&subset), None, aos), n)
+                (evaluate_ap(&prepared, cfg, Some(&subset), None, aos)?, n)
             }
         };
         bins.push(BinResult {

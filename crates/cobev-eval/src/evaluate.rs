@@ -75,7 +75,7 @@ pub fn evaluate(frames: &[FrameLabels], cfg: &EvalConfig) -> Result<EvalResult> 
     unknown_prediction_classes(frames, cfg, &names, &mut warnings);
     let compute_aos = decide_aos(frames, cfg, &mut warnings);
     let prepared = prepare_frames(frames, cfg)?;
-    let ap = evaluate_ap(&prepared, cfg, None, None, compute_aos);
+    let ap = evaluate_ap(&prepared, cfg, None, None, compute_aos)?;
     for (c, class) in ap.classes.iter().enumerate() {
         for (d, diff) in ap.difficulties.iter().enumerate() {
             for (k, set) in ap.settings.iter().enumerate() {

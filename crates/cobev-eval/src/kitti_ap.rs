@@ -58,7 +58,7 @@ pub struct PreparedFrame {
     pub(crate) dt_dc: Vec<f64>,
 }
 
-fn check_finite(frame: &str, side: &str, i: usize, o: &KittiObject) -> Result<()> {
+pub(crate) fn check_finite(frame: &str, side: &str, i: usize, o: &KittiObject) -> Result<()> {
     let vals = [
         ("truncated", o.truncated),
         ("alpha", o.alpha),
@@ -708,11 +708,11 @@ impl ApResult {
     }
 }
 
-/// The reference's AOS switch (`kitti_eval`): some prediction frame is non-empty and, scanning
-/// GT frames in order, a frame whose first object has alpha ≠ −10 comes before any frame whose
-/// first object has alpha −10 … i.e. the first frame with alpha ≠ −10 on its first line exists.
-/// The reference raises IndexError on an empty GT frame met during the scan; here the scan
-/// moves on and a warning says so.
+/// The reference's AOS switch (`kitti_eval`): AOS is computed iff some prediction frame is
+/// non-empty and, scanning the GT frames in order, a frame whose first object has alpha ≠ −10
+/// is found (a first object with alpha −10 moves the scan on). The reference raises
+/// IndexError on an empty GT frame met during the scan; here the scan moves on and a warning
+/// says so.
 pub fn aos_switch(frames: &[FrameLabels], warnings: &mut Vec<String>) -> bool {
     let pred_alpha = frames.iter().any(|f| !f.pred.is_empty());
     let mut valid_alpha_gt = false;
@@ -741,7 +741,31 @@ pub fn evaluate_ap(
     subset: Option<&[usize]>,
     scopes: Option<&[FrameScope]>,
     compute_aos: bool,
-) -> ApResult {
+) -> Result<ApResult> {
+    for c in &cfg.classes {
+        for s in &cfg.settings {
+            if !s.overlaps.contains_key(c) {
+                return Err(EvalError::config(
+                    format!("settings.{}.overlaps", s.name),
+                    format!("no thresholds for class `{c}`"),
+                ));
+            }
+        }
+    }
+    if let Some(sc) = scopes {
+        if sc.len() != frames.len() {
+            return Err(EvalError::config(
+                "scopes",
+                format!("{} scopes for {} frames", sc.len(), frames.len()),
+            ));
+        }
+    }
+    if let Some(&bad) = subset.and_then(|s| s.iter().find(|&&i| i >= frames.len())) {
+        return Err(EvalError::config(
+            "subset",
+            format!("frame index {bad} out of {} frames", frames.len()),
+        ));
+    }
     let all: Vec<usize>;
     let subset = match subset {
         Some(s) => s,
@@ -805,7 +829,7 @@ pub fn evaluate_ap(
         counts[*c].push(cnt);
         curves[*c].push(cv);
     }
-    ApResult {
+    Ok(ApResult {
         classes: cfg.classes.clone(),
         difficulties: cfg.difficulties.iter().map(|d| d.name.clone()).collect(),
         settings: cfg.settings.iter().map(|s| s.name.clone()).collect(),
@@ -819,7 +843,7 @@ pub fn evaluate_ap(
         curves,
         counts,
         num_frames: subset.len(),
-    }
+    })
 }
 
 #[cfg(test)]

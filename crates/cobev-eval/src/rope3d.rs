@@ -285,6 +285,12 @@ pub fn evaluate_similarity(
 ) -> Result<Vec<SimilarityResult>> {
     let names = CoarseNames::new(cfg)?;
     for f in frames {
+        for (i, o) in f.gt.iter().enumerate() {
+            crate::kitti_ap::check_finite(&f.id, "GT", i, o)?;
+        }
+        for (i, o) in f.pred.iter().enumerate() {
+            crate::kitti_ap::check_finite(&f.id, "prediction", i, o)?;
+        }
         if f.ground.is_none() && (!f.gt.is_empty() || !f.pred.is_empty()) {
             return Err(EvalError::Missing(format!(
                 "frame {}: the Rope3D similarity metrics need the frame's ground plane \
