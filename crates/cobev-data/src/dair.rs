@@ -817,8 +817,10 @@ pub fn write_splits(path: impl AsRef<Path>, s: &Splits) -> Result<()> {
 // ---------------------------------------------------------------------------------------------
 // The dataset
 
-/// Which label folder to use. BEVHeight/CoBEV train and evaluate on `label/camera`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+/// Which label folder to use. BEVHeight/CoBEV train and evaluate on `label/camera`. In configs:
+/// `"camera"` or `"virtuallidar"`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum LabelSource {
     #[default]
     Camera,

@@ -339,19 +339,17 @@ pub struct DatasetSpec {
     #[serde(default)]
     pub load_points: bool,
     #[serde(default)]
-    pub dair_labels: LabelSourceSpec,
-}
-
-/// Serde mirror of [`LabelSource`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum LabelSourceSpec {
-    #[default]
-    Camera,
-    Virtuallidar,
+    pub dair_labels: LabelSource,
 }
 
 impl DatasetSpec {
+    /// Reads a spec from a JSON file; unknown keys and bad values are errors naming the file.
+    pub fn from_json_file(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        serde_json::from_str(&crate::error::read_text(path)?)
+            .map_err(|e| DataError::parse(path, e.line(), format!("invalid dataset spec: {e}")))
+    }
+
     /// A spec with defaults for everything but format, root and split.
     pub fn new(format: DatasetFormat, root: impl Into<PathBuf>, split: &str) -> Self {
         DatasetSpec {
@@ -364,7 +362,7 @@ impl DatasetSpec {
             class_map: None,
             classes: None,
             load_points: false,
-            dair_labels: LabelSourceSpec::Camera,
+            dair_labels: LabelSource::Camera,
         }
     }
 
@@ -383,10 +381,7 @@ impl DatasetSpec {
         Ok(SampleOptions {
             classes,
             load_points: self.load_points,
-            dair_labels: match self.dair_labels {
-                LabelSourceSpec::Camera => LabelSource::Camera,
-                LabelSourceSpec::Virtuallidar => LabelSource::VirtualLidar,
-            },
+            dair_labels: self.dair_labels,
         })
     }
 

@@ -548,3 +548,35 @@ fn dair_frame_exports_to_a_kitti_layout() {
         assert!(cobev_data::frames::wrap_angle(e.yaw - n.yaw).abs() < 1e-9);
     }
 }
+
+#[test]
+fn dataset_spec_json() {
+    use cobev_data::sample::{DatasetFormat, DatasetSpec};
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("spec.json");
+    std::fs::write(
+        &p,
+        r#"{"format": "rope3d", "root": "data/rope3d", "split": "val",
+            "rope3d_protocol": "heterologous", "seed": 3, "dair_labels": "virtuallidar"}"#,
+    )
+    .unwrap();
+    let s = DatasetSpec::from_json_file(&p).unwrap();
+    assert_eq!(s.format, DatasetFormat::Rope3d);
+    assert_eq!(
+        s.rope3d_protocol,
+        cobev_data::rope3d::Rope3dProtocol::Heterologous
+    );
+    assert_eq!(s.dair_labels, LabelSource::VirtualLidar);
+    assert_eq!(s.split, "val");
+    assert!(!s.load_points);
+    std::fs::write(
+        &p,
+        "{\"format\": \"dair\", \"root\": \"x\",\n \"splt\": \"train\"}",
+    )
+    .unwrap();
+    let e = DatasetSpec::from_json_file(&p).unwrap_err().to_string();
+    assert!(e.contains("spec.json:2") && e.contains("splt"), "{e}");
+    std::fs::write(&p, r#"{"format": "nuscenes", "root": "x"}"#).unwrap();
+    let e = DatasetSpec::from_json_file(&p).unwrap_err().to_string();
+    assert!(e.contains("spec.json:1") && e.contains("dair"), "{e}");
+}
