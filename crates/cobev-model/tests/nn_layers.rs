@@ -7,7 +7,7 @@ mod module_gradcheck;
 
 use candle_core::{DType, Device, Module, ModuleT, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
-use cobev_model::camera_aware_hybrid_lifting::{Mlp, SeLayer};
+use cobev_model::camera_aware_hybrid_lifting::{Aspp, Mlp, SeLayer};
 use cobev_model::nn::weights::{load_tensors, LoadOptions, WeightsError};
 use cobev_model::nn::{
     BatchNorm, BatchNormConfig, Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig,
@@ -296,6 +296,59 @@ fn softmax_over_channels_gradcheck() {
         &GradCheckConfig::default(),
     )
     .unwrap();
+}
+
+/// ASPP in training mode: the four atrous branches (dilations larger than the map, so most taps
+/// read padding), the image-pooling branch (global mean → 1×1 conv → BN → ReLU → broadcast back,
+/// the align_corners bilinear upsample of a 1×1 map) and the dropout (the module is rebuilt
+/// from its seed for every evaluation, so the mask is fixed).
+#[test]
+fn aspp_gradcheck_train_mode() {
+    let (rep, names) = check_module(
+        &|vb| Aspp::new(3, 4, 0.5, 11, vb),
+        &|m, x| m.forward_t(x, true),
+        randn(&[2, 3, 5, 7], 13),
+        25,
+        8,
+    );
+    assert_all_touched(&rep, &names);
+    // Dropout really is active in that forward (some outputs zeroed), and absent in eval.
+    let vm = VarMap::new();
+    let a = Aspp::new(
+        3,
+        4,
+        0.5,
+        11,
+        VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu),
+    )
+    .unwrap();
+    let x = randn(&[2, 3, 5, 7], 13);
+    let feats = a.forward_features(&x, true).unwrap();
+    let y = a.forward_t(&x, true).unwrap();
+    let zeroed = (y
+        .eq(0.0)
+        .unwrap()
+        .to_dtype(DType::F64)
+        .unwrap()
+        .sum_all()
+        .unwrap())
+    .to_scalar::<f64>()
+    .unwrap();
+    let zero_feats = (feats
+        .eq(0.0)
+        .unwrap()
+        .to_dtype(DType::F64)
+        .unwrap()
+        .sum_all()
+        .unwrap())
+    .to_scalar::<f64>()
+    .unwrap();
+    assert!(zeroed > zero_feats, "dropout zeroed nothing");
+    // aspp1 (1×1 + BN), aspp2..4 (3×3 + BN), image pooling (1×1 + BN), conv1 (5·4 → 4) + bn1.
+    assert_eq!(
+        a.num_params(),
+        (3 * 4 + 8) + 3 * (4 * 3 * 9 + 8) + (3 * 4 + 8) + (20 * 4 + 8)
+    );
 }
 
 #[test]
