@@ -13,9 +13,11 @@
 //!   prediction files, frames for the evaluator.
 //! * [`evaluation`]: protocol per dataset, headline numbers, report files.
 //! * [`robustness`]: the paper's calibration-perturbation sweep.
+//! * [`bn_fold`]: folding eval-mode BatchNorm into the preceding convolution (export).
 //! * [`analysis`]: range- and camera-height-binned AP of one or several models on one figure.
 
 pub mod analysis;
+pub mod bn_fold;
 pub mod checkpoint;
 pub mod clip;
 pub mod error;
