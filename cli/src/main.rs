@@ -21,8 +21,14 @@ enum Command {
     Bench(cmd::bench::Args),
     /// Print the class mappings of the DAIR-V2X-I and Rope3D benchmarks.
     Classes(cmd::classes::Args),
+    /// Generate the synthetic set and inspect a few frames (training/evaluation to follow).
+    Demo(cmd::demo::Args),
     /// Evaluate KITTI-format prediction folders with a benchmark's protocol.
     Eval(cmd::eval::Args),
+    /// Print a frame's calibration and objects; write its boxes on the image and in BEV (PNG).
+    Inspect(cmd::inspect::Args),
+    /// Generate the synthetic roadside dataset in the DAIR-V2X-I native layout.
+    Synth(cmd::synth::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -37,6 +43,9 @@ fn main() -> anyhow::Result<()> {
         Command::Analyze(a) => cmd::analyze::run(a),
         Command::Bench(a) => cmd::bench::run(a),
         Command::Classes(a) => cmd::classes::run(a),
+        Command::Demo(a) => cmd::demo::run(a),
         Command::Eval(a) => cmd::eval::run(a),
+        Command::Inspect(a) => cmd::inspect::run(a),
+        Command::Synth(a) => cmd::synth::run(a),
     }
 }

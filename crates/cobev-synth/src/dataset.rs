@@ -9,6 +9,7 @@ use cobev_data::dair::{write_data_info, write_splits, DairFrameFiles, DataInfoRe
 use cobev_data::error::write_atomic;
 use cobev_data::frames::CameraCalib;
 use cobev_data::image_io::{write_rgb_as, Encoding};
+use cobev_data::pcd::{write_pcd, PcdEncoding};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -198,7 +199,11 @@ fn write_frame(root: &Path, cfg: &SynthConfig, f: &Frame) -> Result<Written, Syn
     let mut points = 0;
     if let Some(p) = &f.points {
         points = p.len();
-        crate::write_points(&root.join(format!("velodyne/{}.pcd", f.id)), p)?;
+        write_pcd(
+            root.join(format!("velodyne/{}.pcd", f.id)),
+            p,
+            PcdEncoding::Binary,
+        )?;
     }
     let mut counts: BTreeMap<String, usize> = BTreeMap::new();
     for l in &f.labels {

@@ -26,8 +26,6 @@ pub mod render;
 pub mod road;
 pub mod scene;
 
-use std::path::Path;
-
 pub use config::SynthConfig;
 pub use dataset::{
     generate, generate_frame, intersections, Frame, Intersection, SynthSummary, SPLIT_FILE,
@@ -42,13 +40,4 @@ pub enum SynthError {
     Config { field: &'static str, msg: String },
     #[error(transparent)]
     Data(#[from] cobev_data::DataError),
-}
-
-/// Writes a point cloud (`[x, y, z, intensity]`, ego frame).
-fn write_points(path: &Path, points: &[[f32; 4]]) -> Result<(), SynthError> {
-    let _ = points;
-    Err(SynthError::Data(cobev_data::DataError::invalid(
-        path,
-        "PCD writing is not available yet (cobev-data has no PCD writer)",
-    )))
 }

@@ -61,7 +61,7 @@ const GRID: Rgb<u8> = Rgb([52, 56, 62]);
 const AXIS_TEXT: Rgb<u8> = Rgb([170, 175, 180]);
 const RING: Rgb<u8> = Rgb([90, 100, 120]);
 const MARGIN_L: f64 = 40.0;
-const MARGIN_T: f64 = 26.0;
+const MARGIN_T: f64 = 34.0;
 const MARGIN_B: f64 = 22.0;
 const MARGIN_R: f64 = 10.0;
 
@@ -111,6 +111,9 @@ impl BevPlot {
             fix(self.y_range, (-50.0, 50.0)),
         )
     }
+
+    /// Pixels above and below the plotted area (title, legend, axis labels).
+    pub const VERTICAL_MARGIN: f64 = MARGIN_T + MARGIN_B;
 
     /// Image size the plot renders at.
     pub fn size(&self) -> (u32, u32) {
@@ -286,7 +289,7 @@ impl BevPlot {
     fn draw_legend(&self, img: &mut RgbImage) {
         let has = |k| self.boxes.iter().any(|b| b.kind == k);
         let mut x = img.width() as f64 - MARGIN_R - 4.0;
-        let y = 12.0;
+        let y = 24.0;
         for (kind, name) in [
             (BoxKind::Prediction, "prediction"),
             (BoxKind::GroundTruth, "ground truth"),

@@ -1,6 +1,6 @@
 //! Small, dependency-light drawing for the PNGs cobev writes: image overlays of projected 3D
 //! boxes ([`box3d`]), bird's-eye-view plots ([`bev`]), line plots with a secondary bar axis
-//! ([`plot`]), and the raster primitives and bitmap text they are built from ([`draw`],
+//! ([`plot`]), whole-frame overlay + BEV panels ([`overlay`]), and the raster primitives and bitmap text they are built from ([`draw`],
 //! [`text`], [`color`]).
 //!
 //! Everything draws on an [`image::RgbImage`] and clips to it; no function panics on points far
@@ -11,6 +11,7 @@ pub mod bev;
 pub mod box3d;
 pub mod color;
 pub mod draw;
+pub mod overlay;
 pub mod plot;
 pub mod text;
 
@@ -21,6 +22,7 @@ pub use box3d::{draw_box3d, draw_cam_box, draw_ego_box, draw_tag, BoxStyle};
 pub use color::class_color;
 pub use draw::Stroke;
 pub use image::{Rgb, RgbImage};
+pub use overlay::{draw_frame_boxes, frame_bev, inspect_panel, sample_boxes, FrameBox};
 pub use plot::{LinePlot, Series};
 pub use text::{draw_text, Anchor};
 
