@@ -188,18 +188,14 @@ fn check_case(case: &str) {
 
         // 3. The same indices from our own geometry (cameras from their design parameters).
         let mut moved = 0;
-        for bi in 0..b {
-            for vi in 0..n {
+        for (bi, views) in index.iter().enumerate() {
+            for (vi, theirs) in views.iter().enumerate() {
                 let cam = camera(&meta, bi, vi);
                 let ours = match branch {
                     "depth" => planner.depth_index(&cam),
                     _ => planner.height_index(&cam),
                 };
-                moved += ours
-                    .iter()
-                    .zip(&index[bi][vi])
-                    .filter(|(a, b)| a != b)
-                    .count();
+                moved += ours.iter().zip(theirs).filter(|(a, b)| a != b).count();
             }
         }
         assert!(
