@@ -56,14 +56,19 @@ fn first_id(src: &Source) -> anyhow::Result<String> {
     id.with_context(|| format!("{}: the dataset has no frames", src.root().display()))
 }
 
-/// Loads a sample with every raw class kept (the class map only matters for training).
+/// Loads a sample with every raw class kept (the class map only matters for training), and its
+/// DAIR point cloud when the file exists.
 pub fn load_sample(src: &Source, id: &str) -> anyhow::Result<Sample> {
     let preset = match src {
         Source::Rope3d(_) => "rope3d-train",
         _ => "dair-train",
     };
     let map = ClassMap::preset(preset).context("built-in class map")?;
-    Ok(src.load(id, &SampleOptions::with_map(map))?)
+    let mut opts = SampleOptions::with_map(map);
+    if let Source::Dair(d) = src {
+        opts.load_points = d.pointcloud_path(id).is_ok_and(|p| p.is_file());
+    }
+    Ok(src.load(id, &opts)?)
 }
 
 /// The calibration and object summary `cobev inspect` prints.
@@ -143,7 +148,8 @@ pub fn summary(s: &Sample) -> String {
 pub fn write_panel(s: &Sample, out: &Path) -> anyhow::Result<()> {
     let boxes = cobev_viz::sample_boxes(s);
     let title = format!("{} BEV (m)", short(&s.id));
-    let panel = cobev_viz::inspect_panel(&s.image, &s.calib, &boxes, &title);
+    let points = s.points.as_deref().unwrap_or(&[]);
+    let panel = cobev_viz::inspect_panel(&s.image, &s.calib, &boxes, points, &title);
     cobev_viz::save_png(&panel, out)?;
     Ok(())
 }

@@ -136,22 +136,37 @@ pub fn frame_bev(calib: &CameraCalib, boxes: &[FrameBox], height_px: u32, title:
     p
 }
 
+/// LiDAR points `[x, y, z, intensity]` (ego frame, intensity 0–255) as grey BEV dots, brighter
+/// for stronger returns.
+pub fn bev_points(points: &[[f32; 4]]) -> Vec<(f64, f64, Rgb<u8>)> {
+    points
+        .iter()
+        .filter(|p| p.iter().all(|v| v.is_finite()))
+        .map(|p| {
+            let g = (70.0 + p[3].clamp(0.0, 255.0) * 0.7) as u8;
+            (p[0] as f64, p[1] as f64, Rgb([g, g, g]))
+        })
+        .collect()
+}
+
 /// Panels are at least this tall: small images are enlarged by an integer factor first, so that
 /// tags and the BEV stay legible.
 pub const MIN_PANEL_HEIGHT: u32 = 480;
 
-/// The image overlay and the BEV plot side by side, the BEV as tall as the image. Images lower
+/// The image overlay and the BEV plot (with `points`, e.g. the frame's LiDAR cloud, under the
+/// boxes) side by side, the BEV as tall as the image. Images lower
 /// than [`MIN_PANEL_HEIGHT`] are enlarged by the smallest integer factor reaching it (K and the
 /// image size scaled with them, so boxes land where they belong).
 pub fn inspect_panel(
     image: &RgbImage,
     calib: &CameraCalib,
     boxes: &[FrameBox],
+    points: &[[f32; 4]],
     title: &str,
 ) -> RgbImage {
     let f = MIN_PANEL_HEIGHT.div_ceil(image.height().max(1)).max(1);
     if f == 1 {
-        return panel(image, calib, boxes, title);
+        return panel(image, calib, boxes, points, title);
     }
     let big = image::imageops::resize(
         image,
@@ -170,12 +185,20 @@ pub fn inspect_panel(
             ..b.clone()
         })
         .collect();
-    panel(&big, &c, &boxes, title)
+    panel(&big, &c, &boxes, points, title)
 }
 
-fn panel(image: &RgbImage, calib: &CameraCalib, boxes: &[FrameBox], title: &str) -> RgbImage {
+fn panel(
+    image: &RgbImage,
+    calib: &CameraCalib,
+    boxes: &[FrameBox],
+    points: &[[f32; 4]],
+    title: &str,
+) -> RgbImage {
     let overlay = draw_frame_boxes(image, calib, boxes);
-    let bev = frame_bev(calib, boxes, image.height(), title).render();
+    let mut bev = frame_bev(calib, boxes, image.height(), title);
+    bev.points = bev_points(points);
+    let bev = bev.render();
     hconcat(&[&overlay, &bev], Rgb([22, 24, 28]))
 }
 
@@ -228,7 +251,7 @@ mod tests {
             "2D boxes are not filled"
         );
         // A 360 px image is enlarged ×2 for the panel; the boxes move with it.
-        let panel = inspect_panel(&img, &calib, &boxes, "test");
+        let panel = inspect_panel(&img, &calib, &boxes, &[[20.0, 0.0, 0.0, 255.0]], "test");
         assert_eq!(panel.height(), 720);
         assert!(panel.width() > 1280 + 100);
         let p = car_px * 2.0;
