@@ -26,17 +26,39 @@ pub trait Float:
 {
     const ZERO: Self;
     const ONE: Self;
+
+    /// Runs `f` on this thread's scratch buffer of at least `len` elements (contents
+    /// unspecified). The conv kernels' column tiles live there, so repeated convs reuse warm,
+    /// already-mapped memory instead of page-faulting fresh multi-MiB buffers on every tile
+    /// (first-touch costs as much as the write itself on this machine). Reentrant use on one
+    /// thread gets a fresh buffer.
+    fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R;
 }
 
-impl Float for f32 {
-    const ZERO: Self = 0.0;
-    const ONE: Self = 1.0;
+macro_rules! impl_float {
+    ($t:ty, $tls:ident) => {
+        thread_local! {
+            static $tls: std::cell::RefCell<Vec<$t>> = const { std::cell::RefCell::new(Vec::new()) };
+        }
+        impl Float for $t {
+            const ZERO: Self = 0.0;
+            const ONE: Self = 1.0;
+            fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R {
+                $tls.with(|cell| match cell.try_borrow_mut() {
+                    Ok(mut v) => {
+                        if v.len() < len {
+                            v.resize(len, 0.0);
+                        }
+                        f(&mut v[..len])
+                    }
+                    Err(_) => f(&mut vec![0.0; len]),
+                })
+            }
+        }
+    };
 }
-
-impl Float for f64 {
-    const ZERO: Self = 0.0;
-    const ONE: Self = 1.0;
-}
+impl_float!(f32, SCRATCH_F32);
+impl_float!(f64, SCRATCH_F64);
 
 /// A read-only `rows × cols` matrix inside a slice: element `(i, j)` is `data[i·rs + j·cs]`.
 #[derive(Clone, Copy, Debug)]

@@ -136,13 +136,17 @@ pub(crate) fn forward<T: Float>(g: &Geom, x: &[T], w: &[T], bias: Option<&[T]>) 
     let tile = tile_len::<T>(target, g.c * g.kh * g.kw, p);
     let ntiles = p.div_ceil(tile);
     let y_ptr = SyncPtr(y.as_mut_ptr());
-    (0..g.n * ntiles)
-        .into_par_iter()
-        .for_each_init(Vec::new, |col: &mut Vec<T>, item| {
+    let col_len = if g.pointwise() {
+        0
+    } else {
+        g.c * g.kh * g.kw * tile
+    };
+    (0..g.n * ntiles).into_par_iter().for_each(|item| {
+        T::with_scratch(col_len, |col| {
             let (n, (t0, len)) = (item / ntiles, tile_range(item % ntiles, tile, p));
             let x_img = &x[n * img..(n + 1) * img];
+            let col = &mut col[..col_len / tile * len];
             if !g.pointwise() {
-                col.resize(g.c * g.kh * g.kw * len, T::ZERO);
                 im2col(g, x_img, 0, g.c, t0, len, col);
             }
             for gi in 0..g.groups {
@@ -166,7 +170,8 @@ pub(crate) fn forward<T: Float>(g: &Geom, x: &[T], w: &[T], bias: Option<&[T]>) 
                 let c = unsafe { MatMut::from_raw(y0, og, len, p, 1) };
                 gemm(c, bias.is_some(), a, b);
             }
-        });
+        })
+    });
     y
 }
 
@@ -201,9 +206,9 @@ pub(crate) fn grad_input<T: Float>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
     let bpg = cg / cb;
     let m = cb * taps;
     let tile = tile_len::<T>(DGRAD_TILE, m, p);
-    dx.par_chunks_mut(cb * plane).enumerate().for_each_init(
-        Vec::new,
-        |dcol: &mut Vec<T>, (item, dx_blk)| {
+    dx.par_chunks_mut(cb * plane)
+        .enumerate()
+        .for_each(|(item, dx_blk)| {
             // Blocks never straddle a group (cb divides c/groups), groups never an image.
             let (n, gi, cl0) = (
                 item / (g.groups * bpg),
@@ -214,19 +219,20 @@ pub(crate) fn grad_input<T: Float>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
             let wt = MatRef::new(&w[gi * og * kg + cl0 * taps..], m, og, 1, kg);
             let dy_g = &dy[(n * g.o + gi * og) * p..(n * g.o + (gi + 1) * og) * p];
             let c0 = gi * cg + cl0;
-            for t in 0..p.div_ceil(tile) {
-                let (t0, len) = tile_range(t, tile, p);
-                dcol.resize(m * len, T::ZERO);
-                gemm(
-                    MatMut::row_major(dcol, m, len, len),
-                    false,
-                    wt,
-                    MatRef::new(&dy_g[t0..], og, len, p, 1),
-                );
-                col2im_add(g, dcol, c0, c0 + cb, t0, len, dx_blk);
-            }
-        },
-    );
+            T::with_scratch(m * tile, |dcol| {
+                for t in 0..p.div_ceil(tile) {
+                    let (t0, len) = tile_range(t, tile, p);
+                    let dcol = &mut dcol[..m * len];
+                    gemm(
+                        MatMut::row_major(dcol, m, len, len),
+                        false,
+                        wt,
+                        MatRef::new(&dy_g[t0..], og, len, p, 1),
+                    );
+                    col2im_add(g, dcol, c0, c0 + cb, t0, len, dx_blk);
+                }
+            });
+        });
     dx
 }
 
@@ -279,29 +285,40 @@ pub(crate) fn grad_weight<T: Float>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
         .into_par_iter()
         .map(|ch| {
             let mut dw = vec![T::ZERO; wlen];
-            let mut col = Vec::new();
-            for item in items * ch / chunks..items * (ch + 1) / chunks {
-                let (n, (t0, len)) = (item / ntiles, tile_range(item % ntiles, tile, p));
-                let x_img = &x[n * img..(n + 1) * img];
-                if !g.pointwise() {
-                    col.resize(g.c * g.kh * g.kw * len, T::ZERO);
-                    im2col(g, x_img, 0, g.c, t0, len, &mut col);
-                }
-                for gi in 0..g.groups {
-                    let colt = if g.pointwise() {
-                        MatRef::new(&x_img[gi * cg * p + t0..], cg, len, p, 1).t()
-                    } else {
-                        MatRef::row_major(&col[gi * kg * len..(gi + 1) * kg * len], kg, len, len)
+            let rows = if g.pointwise() { 0 } else { g.c * g.kh * g.kw };
+            T::with_scratch(rows * tile, |col| {
+                for item in items * ch / chunks..items * (ch + 1) / chunks {
+                    let (n, (t0, len)) = (item / ntiles, tile_range(item % ntiles, tile, p));
+                    let x_img = &x[n * img..(n + 1) * img];
+                    if !g.pointwise() {
+                        im2col(g, x_img, 0, g.c, t0, len, &mut col[..rows * len]);
+                    }
+                    for gi in 0..g.groups {
+                        let colt = if g.pointwise() {
+                            MatRef::new(&x_img[gi * cg * p + t0..], cg, len, p, 1).t()
+                        } else {
+                            MatRef::row_major(
+                                &col[gi * kg * len..(gi + 1) * kg * len],
+                                kg,
+                                len,
+                                len,
+                            )
                             .t()
-                    };
-                    gemm(
-                        MatMut::row_major(&mut dw[gi * og * kg..(gi + 1) * og * kg], og, kg, kg),
-                        true,
-                        MatRef::new(&dy[(n * g.o + gi * og) * p + t0..], og, len, p, 1),
-                        colt,
-                    );
+                        };
+                        gemm(
+                            MatMut::row_major(
+                                &mut dw[gi * og * kg..(gi + 1) * og * kg],
+                                og,
+                                kg,
+                                kg,
+                            ),
+                            true,
+                            MatRef::new(&dy[(n * g.o + gi * og) * p + t0..], og, len, p, 1),
+                            colt,
+                        );
+                    }
                 }
-            }
+            });
             dw
         })
         .collect();
