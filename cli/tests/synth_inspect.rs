@@ -94,3 +94,70 @@ fn inspect_the_real_rope3d_demo_frame() {
     }
     assert_eq!(decodes(&png).1, 1080);
 }
+
+#[test]
+fn inspect_a_kitti_export_of_the_synthetic_set() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let d = data.to_str().unwrap();
+    cobev(&[
+        "synth",
+        "--out",
+        d,
+        "--intersections",
+        "1",
+        "--frames-per-intersection",
+        "1",
+    ]);
+    let ds = cobev_data::dair::DairDataset::open(&data).unwrap();
+    let kitti = dir.path().join("kitti");
+    let conv = cobev_data::dair::KittiConversion {
+        ry: cobev_data::dair::RyConvention::Geometric,
+        ..Default::default()
+    };
+    cobev_data::kitti_layout::export_dair_frame(&ds, "000000", &kitti, &conv, false).unwrap();
+    let native = cobev(&[
+        "inspect",
+        d,
+        "000000",
+        "--out",
+        dir.path().join("a.png").to_str().unwrap(),
+    ]);
+    let export = cobev(&[
+        "inspect",
+        kitti.to_str().unwrap(),
+        "000000",
+        "--format",
+        "kitti",
+        "--out",
+        dir.path().join("b.png").to_str().unwrap(),
+    ]);
+    // Same camera either way (the export's classes are merged, so only the calibration lines
+    // are compared).
+    let calib_lines = |t: &str| -> Vec<String> {
+        t.lines()
+            .filter(|l| {
+                [
+                    "image",
+                    "focal",
+                    "principal",
+                    "field",
+                    "camera height",
+                    "pitch",
+                ]
+                .iter()
+                .any(|k| l.trim_start().starts_with(k))
+            })
+            .map(String::from)
+            .collect()
+    };
+    assert_eq!(
+        calib_lines(&native),
+        calib_lines(&export),
+        "{native}\n{export}"
+    );
+    assert_eq!(
+        decodes(&dir.path().join("b.png")),
+        decodes(&dir.path().join("a.png"))
+    );
+}
