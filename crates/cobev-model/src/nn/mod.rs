@@ -2,6 +2,7 @@
 //!
 //! - [`conv2d`]: THE convolution wrappers (`Conv2d`, `ConvTranspose2d`); every 2-D convolution
 //!   of the model goes through them.
+//! - [`conv3d`]: `Conv3d` on `[B, C, X, Y, Z]` volumes (`cobev_ops::conv3d` underneath).
 //! - [`batch_norm`]: `BatchNorm` for any rank (1d/2d/3d), PyTorch momentum semantics.
 //! - [`deform_conv2d`]: mmcv's `DeformConv2dPack` (DCNv1 with its offset conv).
 //! - [`dropout`]: dropout with a seeded mask.
@@ -13,12 +14,14 @@
 
 pub mod batch_norm;
 pub mod conv2d;
+pub mod conv3d;
 pub mod deform_conv2d;
 pub mod dropout;
 pub mod weights;
 
 pub use batch_norm::{BatchNorm, BatchNormConfig};
 pub use conv2d::{Conv2d, Conv2dConfig, ConvInit, ConvTranspose2d, ConvTranspose2dConfig};
+pub use conv3d::Conv3d;
 pub use deform_conv2d::DeformConv2dPack;
 pub use dropout::Dropout;
 
