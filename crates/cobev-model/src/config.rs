@@ -378,7 +378,7 @@ impl GridConfig {
         ]
     }
 
-    fn validate(&self) -> Result<(), ConfigError> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         for (name, b) in [
             ("x_bound", self.x_bound),
             ("y_bound", self.y_bound),

@@ -26,6 +26,7 @@
 //! default, `Reference` for parity with the PyTorch code and its trained weights).
 
 pub mod backbone;
+pub mod bev_distillation;
 pub mod bev_encoder;
 pub mod camera_aware_hybrid_lifting;
 pub mod centerpoint_head;
@@ -35,6 +36,7 @@ pub mod decode;
 pub mod frustum;
 pub mod fusion;
 pub mod image_norm;
+pub mod lidar_branch;
 pub mod lifting_geometry;
 pub mod losses;
 pub mod neck;
