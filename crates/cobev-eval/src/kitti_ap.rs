@@ -362,6 +362,61 @@ struct Stats {
     similarity: f64,
 }
 
+/// For one frame: per participating GT (in order), the participating detections with
+/// overlap > min_overlap as (index into `Flags::dt`, overlap), in detection order.
+#[derive(Clone, Copy)]
+struct FrameCands<'a> {
+    /// End (exclusive) of each GT's run in `items`.
+    ends: &'a [u32],
+    items: &'a [(u32, f64)],
+}
+
+/// The candidate lists of every frame of a task, flat.
+#[derive(Default)]
+struct Candidates {
+    ends: Vec<u32>,
+    items: Vec<(u32, f64)>,
+    /// Per frame: (start in `ends`, start in `items`).
+    frame_start: Vec<(usize, usize)>,
+}
+
+impl Candidates {
+    fn build(
+        frames: &[PreparedFrame],
+        subset: &[usize],
+        flags: &[Flags],
+        metric: Metric,
+        min_overlap: f64,
+    ) -> Self {
+        let mut c = Candidates::default();
+        for (k, &fi) in subset.iter().enumerate() {
+            let f = &frames[fi];
+            let fl = &flags[k];
+            let ov = &f.ov[metric.index()];
+            let base = c.items.len();
+            c.frame_start.push((c.ends.len(), base));
+            for &(gi, _) in &fl.gt {
+                for (jj, &(dj, _)) in fl.dt.iter().enumerate() {
+                    let o = ov[dj as usize * f.ng + gi as usize];
+                    if o > min_overlap {
+                        c.items.push((jj as u32, o));
+                    }
+                }
+                c.ends.push((c.items.len() - base) as u32);
+            }
+        }
+        c
+    }
+
+    fn frame(&self, k: usize, n_gt: usize) -> FrameCands<'_> {
+        let (e, i) = self.frame_start[k];
+        FrameCands {
+            ends: &self.ends[e..e + n_gt],
+            items: &self.items[i..],
+        }
+    }
+}
+
 /// Per-detection state during one `compute_statistics` call.
 const FREE: u8 = 0;
 const ASSIGNED: u8 = 1;
@@ -377,6 +432,7 @@ fn compute_statistics(
     thresh: f64,
     compute_fp: bool,
     compute_aos: bool,
+    cands: FrameCands<'_>,
     state: &mut Vec<u8>,
     tp_scores: &mut Vec<f64>,
 ) -> Stats {
@@ -388,26 +444,25 @@ fn compute_statistics(
             FREE
         }
     }));
-    let ov = &f.ov[metric.index()];
     let (mut tp, mut fp, mut fn_) = (0u64, 0u64, 0u64);
     let mut sim_sum = 0.0;
-    for &(gi, gflag) in &fl.gt {
+    let mut start = 0usize;
+    for (g, &(gi, gflag)) in fl.gt.iter().enumerate() {
         let gi = gi as usize;
+        let end = cands.ends[g] as usize;
         let mut det_idx = usize::MAX;
         let mut valid_detection = NO_DETECTION;
         let mut max_overlap = 0.0;
         let mut assigned_ignored_det = false;
-        for (jj, &(dj, dflag)) in fl.dt.iter().enumerate() {
+        // Only detections with overlap > min_overlap can be chosen (every branch needs it);
+        // they are listed in detection order, as the reference loops.
+        for &(jj, overlap) in &cands.items[start..end] {
+            let jj = jj as usize;
             if state[jj] != FREE {
                 continue;
             }
-            let dj = dj as usize;
-            let overlap = ov[dj * f.ng + gi];
-            if overlap <= min_overlap {
-                // Every branch below needs overlap > min_overlap.
-                continue;
-            }
-            let dt_score = f.dt_score[dj];
+            let (dj, dflag) = fl.dt[jj];
+            let dt_score = f.dt_score[dj as usize];
             if !compute_fp && dt_score > valid_detection {
                 det_idx = jj;
                 valid_detection = dt_score;
@@ -422,6 +477,7 @@ fn compute_statistics(
                 assigned_ignored_det = true;
             }
         }
+        start = end;
         if valid_detection == NO_DETECTION && gflag == 0 {
             fn_ += 1;
         } else if valid_detection != NO_DETECTION && (gflag == 1 || fl.dt[det_idx].1 == 1) {
@@ -550,6 +606,7 @@ fn eval_curves(
     min_overlap: f64,
     compute_aos: bool,
 ) -> Curves {
+    let cands = Candidates::build(frames, subset, flags, metric, min_overlap);
     let mut assigned = Vec::new();
     let mut scores = Vec::new();
     for (k, &fi) in subset.iter().enumerate() {
@@ -561,6 +618,7 @@ fn eval_curves(
             0.0,
             false,
             false,
+            cands.frame(k, flags[k].gt.len()),
             &mut assigned,
             &mut scores,
         );
@@ -569,10 +627,14 @@ fn eval_curves(
     let nt = thresholds.len();
     let mut pr = vec![[0.0f64; 4]; nt];
     let mut scratch = Vec::new();
+    let mut fn_without_dt = 0u64;
     for (k, &fi) in subset.iter().enumerate() {
         let f = &frames[fi];
         let fl = &flags[k];
-        if fl.gt.is_empty() && fl.dt.is_empty() {
+        if fl.dt.is_empty() {
+            // No detection at any threshold: only misses (integers, so adding them at the end
+            // is exact).
+            fn_without_dt += fl.num_valid_gt as u64;
             continue;
         }
         // The statistics depend only on which detections pass the threshold; thresholds are
@@ -603,6 +665,7 @@ fn eval_curves(
                             th,
                             true,
                             compute_aos,
+                            cands.frame(k, fl.gt.len()),
                             &mut assigned,
                             &mut scratch,
                         )
@@ -619,6 +682,9 @@ fn eval_curves(
                 pr[t][3] += st.similarity;
             }
         }
+    }
+    for p in &mut pr {
+        p[2] += fn_without_dt as f64;
     }
     let mut precision = [0.0; N_SAMPLE_PTS];
     let mut recall = [0.0; N_SAMPLE_PTS];
