@@ -1,12 +1,22 @@
 //! `cobev bench`: stock candle against the project's convolutions, side by side in one run, on
 //! the conv shapes of the DAIR-V2X-I R50 configuration at 864×1536 (forward, and forward +
-//! backward of input and weight). Prints a markdown table (docs/performance.md keeps the
-//! figures); timings are medians over interleaved repetitions, so compare ratios, not runs.
+//! backward of input and weight), or (`--model`) on whole networks of the detector built from
+//! `cobev_model`. Prints a markdown table (docs/performance.md keeps the figures); timings are
+//! medians over interleaved repetitions, so compare ratios, not runs.
 
 use anyhow::Context;
-use cobev_ops::conv2d::bench::{dair_r50_shapes, format_table, time_passes, time_shape, ConvKind};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use cobev_model::backbone::{ResNet, ResNetConfig};
+use cobev_model::camera_aware_hybrid_lifting::{DepthHeightNet, DepthHeightNetConfig};
+use cobev_model::neck::{SecondFpn, SecondFpnConfig};
+use cobev_ops::conv2d::bench::{
+    dair_r50_shapes, format_table, median, min, time_passes, time_shape, ConvKind,
+};
+use cobev_ops::conv2d::{set_conv_backend, ConvBackend};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
+use std::time::Instant;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -24,6 +34,11 @@ pub struct Args {
     /// the automatic choice).
     #[arg(long, default_value_t = 0)]
     tile_px: usize,
+    /// Instead of single layers, time a whole network at 864×1536, batch 1: `r50` (the image
+    /// backbone) or `image` (backbone + SECONDFPN + DepthHeightNet, everything before the
+    /// voxel pooling). Forward in eval mode, and forward + backward in train mode.
+    #[arg(long, value_parser = ["r50", "image"])]
+    model: Option<String>,
     /// Also write the markdown table to this file.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -39,6 +54,9 @@ fn load_average() -> String {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     anyhow::ensure!(a.reps > 0, "--reps must be at least 1");
+    if let Some(m) = &a.model {
+        return run_model(m, &a);
+    }
     let shapes: Vec<_> = dair_r50_shapes()
         .into_iter()
         .filter(|s| {
@@ -92,6 +110,119 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         load_average(),
     );
     report += &format_table(&rows);
+    println!("{report}");
+    if let Some(path) = &a.out {
+        cobev_data::error::write_atomic(path, report.as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// The network under `--model`, with randomly initialised weights.
+struct Net {
+    backbone: ResNet,
+    neck_and_lifting: Option<(SecondFpn, DepthHeightNet)>,
+    _vars: VarMap,
+}
+
+impl Net {
+    fn new(which: &str) -> candle_core::Result<Self> {
+        let vars = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
+        let backbone = ResNet::new(ResNetConfig::image_backbone(50), vb.pp("backbone"))?;
+        let neck_and_lifting = if which == "image" {
+            let c = backbone.out_channels();
+            let neck = SecondFpn::new(
+                SecondFpnConfig::image_neck([c[0], c[1], c[2], c[3]]),
+                vb.pp("neck"),
+            )?;
+            let dhn = DepthHeightNet::new(
+                DepthHeightNetConfig::paper(512, 240, 90),
+                vb.pp("depth_net"),
+            )?;
+            Some((neck, dhn))
+        } else {
+            None
+        };
+        Ok(Net {
+            backbone,
+            neck_and_lifting,
+            _vars: vars,
+        })
+    }
+
+    /// A scalar that depends on every output (its backward reaches every trained weight).
+    fn loss(&self, img: &Tensor, camera: &Tensor, train: bool) -> candle_core::Result<Tensor> {
+        let feats = self.backbone.forward_t(img, train)?;
+        match &self.neck_and_lifting {
+            None => {
+                let means = feats
+                    .iter()
+                    .map(|f| f.mean_all())
+                    .collect::<candle_core::Result<Vec<_>>>()?;
+                Tensor::stack(&means, 0)?.sum_all()
+            }
+            Some((neck, dhn)) => {
+                let x = neck.forward_t(&feats, train)?;
+                dhn.forward_t(&x, camera, train)?.concat()?.mean_all()
+            }
+        }
+    }
+}
+
+/// `--model`: the whole network with candle's convs and with the fast ones, interleaved.
+fn run_model(which: &str, a: &Args) -> anyhow::Result<()> {
+    let load_before = load_average();
+    let net = Net::new(which)?;
+    let img = (Tensor::rand(0f32, 1f32, (1, 3, 864, 1536), &Device::Cpu)? - 0.5)?;
+    let camera = Tensor::rand(0f32, 1f32, (1, 27), &Device::Cpu)?;
+    let backends = [ConvBackend::Candle, ConvBackend::Fast];
+    let mut fwd = [Vec::new(), Vec::new()];
+    let mut step = [Vec::new(), Vec::new()];
+    let pb = ProgressBar::new((2 * backends.len() * (a.reps + 1)) as u64);
+    for rep in 0..=a.reps {
+        for (i, &b) in backends.iter().enumerate() {
+            set_conv_backend(b);
+            pb.set_message(format!("{which} {b:?} forward"));
+            let t = Instant::now();
+            // Eval mode (BN on running statistics); the graph is dropped at once.
+            let l = net.loss(&img, &camera, false)?.detach();
+            drop(l);
+            let tf = t.elapsed().as_secs_f64();
+            pb.inc(1);
+            pb.set_message(format!("{which} {b:?} forward+backward"));
+            let t = Instant::now();
+            let grads = net.loss(&img, &camera, true)?.backward()?;
+            drop(grads);
+            let ts = t.elapsed().as_secs_f64();
+            pb.inc(1);
+            if rep > 0 {
+                // Repetition 0 is the warm-up.
+                fwd[i].push(tf);
+                step[i].push(ts);
+            }
+        }
+    }
+    pb.finish_and_clear();
+    set_conv_backend(ConvBackend::Fast);
+    let s = |v: &[f64]| format!("{:.2} ({:.2})", median(v), min(v));
+    let report = format!(
+        "`{which}` at 864×1536, batch 1, f32, {} rayon threads, {} reps; load average {} before, {} after.\n\
+         s = median (min) seconds; speed-up = candle median / fast median.\n\n\
+         | pass | candle s | fast s | speed-up |\n|---|---:|---:|---:|\n\
+         | forward (eval) | {} | {} | {:.1}× |\n\
+         | forward + backward (train) | {} | {} | {:.1}× |\n",
+        rayon::current_num_threads(),
+        a.reps,
+        load_before,
+        load_average(),
+        s(&fwd[0]),
+        s(&fwd[1]),
+        median(&fwd[0]) / median(&fwd[1]),
+        s(&step[0]),
+        s(&step[1]),
+        median(&step[0]) / median(&step[1]),
+    );
     println!("{report}");
     if let Some(path) = &a.out {
         cobev_data::error::write_atomic(path, report.as_bytes())
