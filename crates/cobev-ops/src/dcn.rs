@@ -17,8 +17,14 @@
 //! output is one GEMM per group. The backward recomputes the columns, accumulates
 //! `grad_weight += grad_out · colᵀ`, forms `grad_col = weightᵀ · grad_out`, scatters it into
 //! `grad_x` with the same bilinear weights (col2im; one channel plane per task, so no races), and
-//! contracts it with the bilinear coordinate derivatives for `grad_offset`. Only f32 and f64 are
+//! contracts it with the bilinear coordinate derivatives for `grad_offset`. The sampling passes
+//! walk the tap table in L1-sized chunks shared by a block of channels. Only f32 and f64 are
 //! supported; there is no CUDA kernel.
+//!
+//! Speed (`examples/dcn_bench.rs`, 512 channels, 54×96, groups 4, release, 2 loaded cores): the
+//! forward takes 2.4–2.9× and forward + backward 1.8–2.7× the time of the plain grouped
+//! convolution of the same shape (`cobev_ops::conv2d`). A channels-last variant (vectorised
+//! corner blends) measured the same on this machine and was not kept.
 //!
 //! The gradient is the exact adjoint of the forward. torchvision's col2im tests neighbours with
 //! `|y − y_p| < 1` instead of reusing the forward's corner masks; the two agree except on a set
@@ -339,17 +345,102 @@ fn build_taps<T: Real>(off: &[T], geo: &Geometry) -> Vec<Tap<T>> {
     taps
 }
 
-/// Bilinear im2col of one image: `col[c·K + k, p]`.
+/// Taps per inner chunk: the chunk of the tap table (64 B per tap in f32) stays in L1 while a
+/// block of channels reads it.
+const TAP_CHUNK: usize = 256;
+/// Channels per parallel task in the im2col / col2im passes.
+const CHANNEL_BLOCK: usize = 8;
+
+/// Bilinear im2col of one image: `col[c·K + k, p]`. Parallel over channel blocks; within a
+/// block the tap table is walked in chunks, each chunk serving every channel of the block.
 fn fill_columns<T: Real>(xb: &[T], taps: &[Tap<T>], col: &mut [T], geo: &Geometry) {
     let (kp, hw) = (geo.k() * geo.p(), geo.hw());
     let ch_per_dg = geo.cin / geo.dg();
-    col.par_chunks_mut(kp).enumerate().for_each(|(c, colc)| {
-        let plane = &xb[c * hw..(c + 1) * hw];
-        let t = &taps[(c / ch_per_dg) * kp..(c / ch_per_dg + 1) * kp];
-        for (v, tap) in colc.iter_mut().zip(t) {
-            *v = tap.sample(plane);
-        }
-    });
+    col.par_chunks_mut(CHANNEL_BLOCK * kp)
+        .enumerate()
+        .for_each(|(blk, cols)| {
+            let c0 = blk * CHANNEL_BLOCK;
+            for start in (0..kp).step_by(TAP_CHUNK) {
+                let end = (start + TAP_CHUNK).min(kp);
+                for (ci, colc) in cols.chunks_mut(kp).enumerate() {
+                    let c = c0 + ci;
+                    let plane = &xb[c * hw..(c + 1) * hw];
+                    let t0 = (c / ch_per_dg) * kp;
+                    for (v, tap) in colc[start..end].iter_mut().zip(&taps[t0 + start..t0 + end]) {
+                        *v = tap.sample(plane);
+                    }
+                }
+            }
+        });
+}
+
+/// col2im of one image: `gx[c, ·] += Σ_{k,p} w · grad_col[c·K + k, p]` at the tap corners.
+/// Every channel plane belongs to one task (no races).
+fn scatter_columns<T: Real>(gxb: &mut [T], taps: &[Tap<T>], gcol: &[T], geo: &Geometry) {
+    let (kp, hw) = (geo.k() * geo.p(), geo.hw());
+    let ch_per_dg = geo.cin / geo.dg();
+    gxb.par_chunks_mut(CHANNEL_BLOCK * hw)
+        .enumerate()
+        .for_each(|(blk, planes)| {
+            let c0 = blk * CHANNEL_BLOCK;
+            for start in (0..kp).step_by(TAP_CHUNK) {
+                let end = (start + TAP_CHUNK).min(kp);
+                for (ci, plane) in planes.chunks_mut(hw).enumerate() {
+                    let c = c0 + ci;
+                    let t0 = (c / ch_per_dg) * kp;
+                    let gc = &gcol[c * kp + start..c * kp + end];
+                    for (tap, &g) in taps[t0 + start..t0 + end].iter().zip(gc) {
+                        for q in 0..4 {
+                            plane[tap.idx[q] as usize] += tap.w[q] * g;
+                        }
+                    }
+                }
+            }
+        });
+}
+
+/// Offset gradient of one image, `[dg·2K, P]`: for tap row q = g·K + k,
+/// `∂L/∂Δy[q, p] = Σ_{c ∈ g} grad_col[c·K + k, p] · Σ_corners ∂w/∂y · x[c, corner]` (Δx alike).
+/// Parallel over (q, pixel chunk); each chunk of the table serves all channels of the group.
+fn offset_gradient<T: Real>(xb: &[T], taps: &[Tap<T>], gcol: &[T], goff: &mut [T], geo: &Geometry) {
+    let (k, p, hw) = (geo.k(), geo.p(), geo.hw());
+    let kp = k * p;
+    let ch_per_dg = geo.cin / geo.dg();
+    let chunks = p.div_ceil(TAP_CHUNK);
+    let parts: Vec<(Vec<T>, Vec<T>)> = (0..geo.dg() * k * chunks)
+        .into_par_iter()
+        .map(|task| {
+            let (q, ch) = (task / chunks, task % chunks);
+            let (dgi, tap) = (q / k, q % k);
+            let (start, end) = (ch * TAP_CHUNK, ((ch + 1) * TAP_CHUNK).min(p));
+            let t = &taps[q * p + start..q * p + end];
+            let mut gy = vec![T::ZERO; end - start];
+            let mut gx = vec![T::ZERO; end - start];
+            for c in dgi * ch_per_dg..(dgi + 1) * ch_per_dg {
+                let plane = &xb[c * hw..(c + 1) * hw];
+                let gc = &gcol[c * kp + tap * p + start..c * kp + tap * p + end];
+                for (i, tp) in t.iter().enumerate() {
+                    let v = [
+                        plane[tp.idx[0] as usize],
+                        plane[tp.idx[1] as usize],
+                        plane[tp.idx[2] as usize],
+                        plane[tp.idx[3] as usize],
+                    ];
+                    let sy = tp.dy[0] * v[0] + tp.dy[1] * v[1] + tp.dy[2] * v[2] + tp.dy[3] * v[3];
+                    let sx = tp.dx[0] * v[0] + tp.dx[1] * v[1] + tp.dx[2] * v[2] + tp.dx[3] * v[3];
+                    gy[i] += gc[i] * sy;
+                    gx[i] += gc[i] * sx;
+                }
+            }
+            (gy, gx)
+        })
+        .collect();
+    for (task, (gy, gx)) in parts.into_iter().enumerate() {
+        let (q, ch) = (task / chunks, task % chunks);
+        let start = ch * TAP_CHUNK;
+        goff[2 * q * p + start..2 * q * p + start + gy.len()].copy_from_slice(&gy);
+        goff[(2 * q + 1) * p + start..(2 * q + 1) * p + start + gx.len()].copy_from_slice(&gx);
+    }
 }
 
 /// A row-major-or-strided matrix operand: `(data, row stride, column stride)`.
@@ -466,7 +557,6 @@ fn backward_kernel<T: Real>(x: &[T], off: &[T], wt: &[T], gout: &[T], geo: &Geom
     let (gx, rest) = all.split_at_mut(nx);
     let (goff, gw) = rest.split_at_mut(noff);
     let mut col = vec![T::ZERO; geo.cin * kp];
-    let ch_per_dg = geo.cin / geo.dg();
     for bi in 0..geo.b {
         let xb = &x[bi * geo.cin * hw..(bi + 1) * geo.cin * hw];
         let gob = &gout[bi * geo.cout * p..(bi + 1) * geo.cout * p];
@@ -500,48 +590,19 @@ fn backward_kernel<T: Real>(x: &[T], off: &[T], wt: &[T], gout: &[T], geo: &Geom
                 (&gob[g * cout_g * p..(g + 1) * cout_g * p], p, 1),
             );
         }
-        let gcol = &col;
-        // col2im: every channel plane is written by one task.
-        gx[bi * geo.cin * hw..(bi + 1) * geo.cin * hw]
-            .par_chunks_mut(hw)
-            .enumerate()
-            .for_each(|(c, plane)| {
-                let t = &taps[(c / ch_per_dg) * kp..(c / ch_per_dg + 1) * kp];
-                let gc = &gcol[c * kp..(c + 1) * kp];
-                for (tap, &g) in t.iter().zip(gc) {
-                    for q in 0..4 {
-                        plane[tap.idx[q] as usize] += tap.w[q] * g;
-                    }
-                }
-            });
-        // grad_offset[(g·K + k)·2 + {0, 1}, p] = Σ_c grad_col[c, k, p] · ∂sample/∂{y, x}.
-        goff[bi * off_per_img..(bi + 1) * off_per_img]
-            .par_chunks_mut(2 * p)
-            .enumerate()
-            .for_each(|(q, go)| {
-                let (dgi, tap) = (q / k, q % k);
-                let t = &taps[q * p..(q + 1) * p];
-                let (gy, gxx) = go.split_at_mut(p);
-                for c in dgi * ch_per_dg..(dgi + 1) * ch_per_dg {
-                    let plane = &xb[c * hw..(c + 1) * hw];
-                    let gc = &gcol[c * kp + tap * p..c * kp + (tap + 1) * p];
-                    for pix in 0..p {
-                        let tp = &t[pix];
-                        let v = [
-                            plane[tp.idx[0] as usize],
-                            plane[tp.idx[1] as usize],
-                            plane[tp.idx[2] as usize],
-                            plane[tp.idx[3] as usize],
-                        ];
-                        let sy =
-                            tp.dy[0] * v[0] + tp.dy[1] * v[1] + tp.dy[2] * v[2] + tp.dy[3] * v[3];
-                        let sx =
-                            tp.dx[0] * v[0] + tp.dx[1] * v[1] + tp.dx[2] * v[2] + tp.dx[3] * v[3];
-                        gy[pix] += gc[pix] * sy;
-                        gxx[pix] += gc[pix] * sx;
-                    }
-                }
-            });
+        scatter_columns(
+            &mut gx[bi * geo.cin * hw..(bi + 1) * geo.cin * hw],
+            &taps,
+            &col,
+            geo,
+        );
+        offset_gradient(
+            xb,
+            &taps,
+            &col,
+            &mut goff[bi * off_per_img..(bi + 1) * off_per_img],
+            geo,
+        );
     }
     all
 }
