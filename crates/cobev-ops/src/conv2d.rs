@@ -192,8 +192,13 @@ impl ConvTranspose2dParams {
             }
             out[a] = full - 2 * p;
         }
-        let geom = self.as_conv().geom(&[n, coutg * g, out[0], out[1]], w)?;
-        debug_assert_eq!((geom.oh, geom.ow), (h, wi));
+        let mut geom = self.as_conv().geom(&[n, coutg * g, out[0], out[1]], w)?;
+        // The adjoint conv of our output has our input's size, except when the output padding
+        // reaches a full stride (allowed when it is below the dilation): then it would have
+        // extra rows/columns that x doesn't have, i.e. zeros in dY. The kernels bound every
+        // loop by (oh, ow), so capping them is exact.
+        debug_assert!(geom.oh >= h && geom.ow >= wi);
+        (geom.oh, geom.ow) = (h, wi);
         Ok(geom)
     }
 }

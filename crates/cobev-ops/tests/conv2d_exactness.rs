@@ -436,6 +436,9 @@ fn conv_transpose_matches_definition_and_gradients() {
         ([1, 4, 6, 5], 3, 3, tp(2, 1, 1, 1, 1)),
         ([2, 8, 5, 6], 2, 3, tp(1, 2, 0, 2, 4)),
         ([1, 4, 4, 7], 3, 3, tp(3, 1, 2, 1, 2)),
+        // output padding ≥ stride (allowed below the dilation)
+        ([1, 3, 5, 4], 2, 3, tp(1, 0, 1, 2, 1)),
+        ([1, 2, 4, 5], 2, 2, tp(2, 1, 2, 3, 1)),
     ];
     for (i, &(xd, coutg, k, p)) in cases.iter().enumerate() {
         let wd = [xd[1], coutg, k, k];
