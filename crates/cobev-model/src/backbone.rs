@@ -206,7 +206,7 @@ pub struct BasicBlock {
 
 impl BasicBlock {
     /// `BasicBlock(inplanes, planes, stride, dilation)`; a downsample is built when the stride
-    /// or the channel count changes.
+    /// or the channel count changes. Convs get mmdet's ResNet init (Kaiming normal, fan_out).
     pub fn new(
         inplanes: usize,
         planes: usize,
@@ -216,7 +216,32 @@ impl BasicBlock {
         zero_init_residual: bool,
         vb: VarBuilder,
     ) -> Result<Self> {
-        let c = conv_cfg();
+        Self::new_with_init(
+            inplanes,
+            planes,
+            stride,
+            dilation,
+            bn,
+            zero_init_residual,
+            ConvInit::KaimingNormalFanOut,
+            vb,
+        )
+    }
+
+    /// As [`BasicBlock::new`] with the convs' init chosen (a BasicBlock outside a ResNet, as in
+    /// DepthHeightNet, keeps PyTorch's default init).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new_with_init(
+        inplanes: usize,
+        planes: usize,
+        stride: usize,
+        dilation: usize,
+        bn: BatchNormConfig,
+        zero_init_residual: bool,
+        init: ConvInit,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let c = conv_cfg().init(init);
         let downsample = if stride != 1 || inplanes != planes {
             Some(Downsample::new(
                 inplanes,

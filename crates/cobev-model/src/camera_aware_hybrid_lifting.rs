@@ -344,13 +344,14 @@ impl LiftingBranch {
         let seq = vb.pp(format!("{name}_conv"));
         let blocks = (0..3)
             .map(|i| {
-                BasicBlock::new(
+                BasicBlock::new_with_init(
                     in_c,
                     mid,
                     1,
                     1,
                     BatchNormConfig::default(),
                     false,
+                    ConvInit::TorchDefault,
                     seq.pp(i),
                 )
             })
