@@ -126,6 +126,17 @@ fn synth_frame(id: usize, rng: &mut ChaCha8Rng, k: &Matrix3<f64>) -> FrameLabels
     }
 }
 
+/// CPU time of the whole process (all threads), seconds, from /proc/self/stat (Linux); it is
+/// not inflated by other processes competing for the cores, unlike wall time.
+fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = &stat[stat.rfind(')')? + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
+}
+
 fn main() {
     let n: usize = std::env::args()
         .skip(1)
@@ -148,12 +159,14 @@ fn main() {
     let _ = evaluate(&frames[..n.min(200)], &cfg).unwrap();
     let mut best = f64::INFINITY;
     let mut result = None;
+    let cpu0 = process_cpu_seconds();
     for _ in 0..3 {
         let t = Instant::now();
         let r = evaluate(&frames, &cfg).unwrap();
         best = best.min(t.elapsed().as_secs_f64());
         result = Some(r);
     }
+    let cpu = cpu0.zip(process_cpu_seconds()).map(|(a, b)| (b - a) / 3.0);
     let r = result.unwrap();
     let t = Instant::now();
     let prepared = cobev_eval::kitti_ap::prepare_frames(&frames, &cfg).unwrap();
@@ -162,6 +175,9 @@ fn main() {
     let _ = cobev_eval::kitti_ap::evaluate_ap(&prepared, &cfg, None, None, true).unwrap();
     let ap_s = t.elapsed().as_secs_f64();
     println!("in-memory evaluate (DAIR-V2X-I protocol, R40+R11, AOS): best of 3 = {best:.3} s");
+    if let Some(c) = cpu {
+        println!("  CPU time per evaluate (all threads, mean of 3) = {c:.2} s");
+    }
     println!("  of which: overlaps (prepare_frames) {prep_s:.3} s, AP passes {ap_s:.3} s");
     println!(
         "  Car loose 3D AP|R40 moderate = {:.2}, AOS computed: {}",
