@@ -56,6 +56,17 @@ impl DistanceMeasure {
         })
     }
 
+    /// The distance of a camera-frame bottom centre `loc` by this measure; the ego-frame
+    /// measures need the frame's camera→ego transform (`frame` names it in the error).
+    pub fn distance(
+        self,
+        loc: &[f64; 3],
+        cam2ego: Option<&cobev_data::frames::Mat4>,
+        frame: &str,
+    ) -> Result<f64> {
+        object_distance(loc, self, cam2ego, frame)
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             DistanceMeasure::Camera => "camera",
