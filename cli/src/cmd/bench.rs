@@ -36,7 +36,8 @@ pub struct Args {
     tile_px: usize,
     /// Instead of single layers, time a whole network at 864×1536, batch 1: `r50` (the image
     /// backbone) or `image` (backbone + SECONDFPN + DepthHeightNet, everything before the
-    /// voxel pooling). Forward in eval mode, and forward + backward in train mode.
+    /// voxel pooling). Forward in eval mode, and forward + backward in train mode (no warm-up
+    /// round: the passes take seconds to minutes).
     #[arg(long, value_parser = ["r50", "image"])]
     model: Option<String>,
     /// Also write the markdown table to this file.
@@ -164,7 +165,10 @@ impl Net {
             }
             Some((neck, dhn)) => {
                 let x = neck.forward_t(&feats, train)?;
-                dhn.forward_t(&x, camera, train)?.concat()?.mean_all()
+                // DepthHeightNet stays in eval mode: its BatchNorm1d over the camera vector
+                // can't use batch statistics of one sample (PyTorch refuses too). The backward
+                // still runs through every conv.
+                dhn.forward_t(&x, camera, false)?.concat()?.mean_all()
             }
         }
     }
@@ -179,8 +183,9 @@ fn run_model(which: &str, a: &Args) -> anyhow::Result<()> {
     let backends = [ConvBackend::Candle, ConvBackend::Fast];
     let mut fwd = [Vec::new(), Vec::new()];
     let mut step = [Vec::new(), Vec::new()];
-    let pb = ProgressBar::new((2 * backends.len() * (a.reps + 1)) as u64);
-    for rep in 0..=a.reps {
+    // No warm-up round: each pass takes seconds to minutes, so one-time costs are noise.
+    let pb = ProgressBar::new((2 * backends.len() * a.reps) as u64);
+    for _ in 0..a.reps {
         for (i, &b) in backends.iter().enumerate() {
             set_conv_backend(b);
             pb.set_message(format!("{which} {b:?} forward"));
@@ -196,11 +201,8 @@ fn run_model(which: &str, a: &Args) -> anyhow::Result<()> {
             drop(grads);
             let ts = t.elapsed().as_secs_f64();
             pb.inc(1);
-            if rep > 0 {
-                // Repetition 0 is the warm-up.
-                fwd[i].push(tf);
-                step[i].push(ts);
-            }
+            fwd[i].push(tf);
+            step[i].push(ts);
         }
     }
     pb.finish_and_clear();
