@@ -43,6 +43,7 @@ pub mod neck;
 pub mod nn;
 pub mod partial_pillar_pooling;
 pub mod targets;
+pub mod teacher;
 pub mod volume_reduction;
 
 pub use config::{ConfigError, Convention};
