@@ -160,8 +160,7 @@ fn sync_file(path: &Path) -> Result<()> {
 
 fn save_tensors(tensors: &HashMap<String, Tensor>, path: &Path) -> Result<()> {
     candle_core::safetensors::save(tensors, path)
-        .map_err(|e| PipelineError::checkpoint(path, format!("cannot write: {e}")))?;
-    sync_file(path)
+        .map_err(|e| PipelineError::checkpoint(path, format!("cannot write: {e}")))
 }
 
 /// Every variable of `varmap` by name.
@@ -175,14 +174,10 @@ pub fn varmap_tensors(varmap: &VarMap) -> HashMap<String, Tensor> {
         .collect()
 }
 
-/// Writes a checkpoint folder `dir` atomically (see the module docs). An existing checkpoint of
-/// the same name is replaced only once the new one is complete.
-pub fn save(
-    dir: &Path,
-    varmap: &VarMap,
-    optimizer: Option<&AdamW>,
-    state: &CheckpointState,
-) -> Result<()> {
+/// Writes a folder atomically: `fill` writes its files into a hidden sibling temporary, which
+/// is renamed to `dir` only when `fill` succeeded (an existing `dir` is replaced then). Files
+/// are flushed to disk first; on error the temporary is removed.
+pub fn write_dir_atomic(dir: &Path, fill: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     let parent = dir
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
@@ -199,19 +194,13 @@ pub fn save(
     }
     let write = || -> Result<()> {
         std::fs::create_dir(&tmp).map_err(|e| io_err(&tmp, e))?;
-        save_tensors(&varmap_tensors(varmap), &tmp.join(MODEL_FILE))?;
-        #[cfg(test)]
-        if tests::FAIL_AFTER_MODEL.with(|f| f.get()) {
-            return Err(PipelineError::invalid("injected failure"));
+        fill(&tmp)?;
+        for e in std::fs::read_dir(&tmp).map_err(|e| io_err(&tmp, e))? {
+            let p = e.map_err(|e| io_err(&tmp, e))?.path();
+            if p.is_file() {
+                sync_file(&p)?;
+            }
         }
-        if let Some(opt) = optimizer {
-            save_tensors(&opt.state_tensors(), &tmp.join(OPTIMIZER_FILE))?;
-        }
-        let json = serde_json::to_string_pretty(state)
-            .map_err(|e| PipelineError::checkpoint(dir, format!("cannot serialise state: {e}")))?;
-        let sp = tmp.join(STATE_FILE);
-        std::fs::write(&sp, json).map_err(|e| io_err(&sp, e))?;
-        sync_file(&sp)?;
         Ok(())
     };
     if let Err(e) = write() {
@@ -241,6 +230,30 @@ pub fn save(
         let _ = f.sync_all();
     }
     Ok(())
+}
+
+/// Writes a checkpoint folder `dir` atomically ([`write_dir_atomic`]). An existing checkpoint
+/// of the same name is replaced only once the new one is complete.
+pub fn save(
+    dir: &Path,
+    varmap: &VarMap,
+    optimizer: Option<&AdamW>,
+    state: &CheckpointState,
+) -> Result<()> {
+    write_dir_atomic(dir, |tmp| {
+        save_tensors(&varmap_tensors(varmap), &tmp.join(MODEL_FILE))?;
+        #[cfg(test)]
+        if tests::FAIL_AFTER_MODEL.with(|f| f.get()) {
+            return Err(PipelineError::invalid("injected failure"));
+        }
+        if let Some(opt) = optimizer {
+            save_tensors(&opt.state_tensors(), &tmp.join(OPTIMIZER_FILE))?;
+        }
+        let json = serde_json::to_string_pretty(state)
+            .map_err(|e| PipelineError::checkpoint(dir, format!("cannot serialise state: {e}")))?;
+        let sp = tmp.join(STATE_FILE);
+        std::fs::write(&sp, json).map_err(|e| io_err(&sp, e))
+    })
 }
 
 /// Reads `state.json` of the checkpoint `path` names ([`resolve`]).

@@ -3,7 +3,6 @@
 
 use std::path::{Path, PathBuf};
 
-use cobev_data::frames::transform_point;
 use cobev_data::sample::DatasetFormat;
 use cobev_eval::binned::DistanceMeasure;
 use cobev_eval::kitti_ap::{evaluate_ap, prepare_frames, FrameScope};
@@ -109,24 +108,7 @@ impl RangeBand {
     /// The distance of a camera-frame bottom centre by this band's measure (the measures of
     /// `cobev_eval::binned`; the ego-frame ones need the frame's camera→ego transform).
     pub fn distance(&self, f: &FrameLabels, loc: &[f64; 3]) -> Result<f64> {
-        Ok(match self.measure {
-            DistanceMeasure::Camera => (loc[0] * loc[0] + loc[2] * loc[2]).sqrt(),
-            m => {
-                let c2e = f.cam2ego.as_ref().ok_or_else(|| {
-                    PipelineError::invalid(format!(
-                        "frame {}: the `{}` distance needs the camera→ego transform",
-                        f.id,
-                        m.name()
-                    ))
-                })?;
-                let p = transform_point(c2e, &(*loc).into());
-                if m == DistanceMeasure::EgoX {
-                    p.x
-                } else {
-                    (p.x * p.x + p.y * p.y).sqrt()
-                }
-            }
-        })
+        Ok(self.measure.distance(loc, f.cam2ego.as_ref(), &f.id)?)
     }
 
     pub fn contains(&self, d: f64) -> bool {
@@ -169,7 +151,7 @@ pub fn evaluate_in_range(
     }
     let mut r = cobev_eval::evaluate(&inside, cfg)?;
     let prepared = prepare_frames(frames, cfg)?;
-    r.ap = evaluate_ap(&prepared, cfg, None, Some(&scopes), r.ap.aos_computed);
+    r.ap = evaluate_ap(&prepared, cfg, None, Some(&scopes), r.ap.aos_computed)?;
     if let Some(rc) = &cfg.rope3d {
         let mut w = Vec::new();
         r.rope_scores = cobev_eval::rope3d::rope_scores(&r.ap, &r.similarity, rc, &mut w);

@@ -14,12 +14,17 @@
 //! * [`evaluation`]: protocol per dataset, headline numbers, report files.
 //! * [`robustness`]: the paper's calibration-perturbation sweep.
 //! * [`bn_fold`]: folding eval-mode BatchNorm into the preceding convolution (export).
+//! * [`config`]: the training config file (model, data, augmentation, optimisation, eval).
+//! * [`model`]: the detector's seeded construction, checkpoint loading, training, loading and
+//!   inference adapters.
+//! * [`run`]: one entry point per `cobev` subcommand.
 //! * [`analysis`]: range- and camera-height-binned AP of one or several models on one figure.
 
 pub mod analysis;
 pub mod bn_fold;
 pub mod checkpoint;
 pub mod clip;
+pub mod config;
 pub mod error;
 pub mod evaluation;
 pub mod inference;

@@ -44,6 +44,11 @@ pub trait TrainModel {
     /// Called before the forward pass of every optimizer step (0-based `global_step`), e.g. to
     /// key dropout masks by the step so that a resumed run draws the same masks.
     fn begin_step(&self, _global_step: u64) {}
+    /// The variables the optimizer updates (default: every variable but the BatchNorm
+    /// statistics).
+    fn trainable_vars(&self, varmap: &VarMap) -> Vec<(String, candle_core::Var)> {
+        crate::optim::trainable_vars(varmap)
+    }
 }
 
 /// Loads batches for the loop (called on the loader thread).
@@ -187,6 +192,10 @@ pub struct RunSpec {
     pub train_config: serde_json::Value,
     /// Show an indicatif progress bar.
     pub progress: bool,
+    /// Stop (with a checkpoint) after the first step that ends past this instant: a wall-clock
+    /// budget (the demo). The stopping step then depends on the machine's speed; the steps
+    /// themselves do not.
+    pub deadline: Option<Instant>,
 }
 
 /// What a run did.
@@ -252,7 +261,7 @@ where
         )));
     }
     let out = &run.out_dir;
-    let mut opt = AdamW::from_varmap(varmap, opts.optimizer, opts.base_lr())?;
+    let mut opt = AdamW::new(model.trainable_vars(varmap), opts.optimizer, opts.base_lr())?;
     let mut seed = opts.seed;
 
     // Where to start.
@@ -454,6 +463,11 @@ where
             if budget_hit(pos.step) {
                 last_checkpoint = Some(save(&pos, &opt, last_loss)?);
                 tracing::info!("reached max_steps = {}", pos.step);
+                break 'epochs;
+            }
+            if run.deadline.is_some_and(|d| Instant::now() >= d) {
+                last_checkpoint = Some(save(&pos, &opt, last_loss)?);
+                tracing::info!("time budget used up at step {}", pos.step);
                 break 'epochs;
             }
             if periodic && !epoch_done {

@@ -123,6 +123,7 @@ fn spec(dir: &Path, resume: bool, hidden: usize) -> RunSpec {
         model_config: serde_json::json!({"mlp": {"hidden": hidden}}),
         train_config: serde_json::json!({"note": "test"}),
         progress: false,
+        deadline: None,
     }
 }
 
@@ -419,4 +420,18 @@ fn bad_options_name_the_field_and_write_nothing() {
         .to_string();
     assert!(e.contains("fewer than one batch"), "{e}");
     assert!(!out.exists());
+}
+
+#[test]
+fn a_deadline_stops_with_a_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let varmap = VarMap::new();
+    let m = Mlp::new(&varmap, 5, 16);
+    let spec = RunSpec {
+        deadline: Some(Instant::now()),
+        ..spec(dir.path(), false, 16)
+    };
+    let s = train(&m, &varmap, Arc::new(data(40)), &opts(), &spec, val).unwrap();
+    assert_eq!(s.global_step, 1);
+    assert_eq!(checkpoint::list(dir.path()).unwrap().len(), 1);
 }
