@@ -4,14 +4,25 @@
 //! `[B, O, X′, Y′, Z′]`, with per-axis stride and zero padding (dilation 1, groups 1: all that
 //! CoBEV's 3-D layers use).
 //!
-//! It is a composition of differentiable ops, so its backward is theirs: the `kz` taps along Z
-//! are separate batched 2-D convolutions over (X, Y) with Z folded into the batch
-//! ([`crate::conv2d::conv2d`], the project's fast CPU conv with its own checked backward, or
-//! candle's), summed. Taps whose input would lie entirely in the Z padding are skipped, and
-//! every tap convolves only the Z slices it really reaches, so the CoBEV cases with few Z cells
-//! (Z = 1: the 7³ encoders become one 7×7 conv) cost no more than the non-zero work.
+//! [`conv3d_composed`] is a composition of differentiable ops: the `kz` taps along Z are separate
+//! batched 2-D convolutions over (X, Y) with Z folded into the batch ([`crate::conv2d::conv2d`],
+//! the project's fast CPU conv with its own checked backward, or candle's), summed. Taps whose
+//! input would lie entirely in the Z padding are skipped, and every tap convolves only the Z
+//! slices it really reaches, so the CoBEV cases with few Z cells (Z = 1: the 7³ encoders become
+//! one 7×7 conv) cost no more than the non-zero work.
+//!
+//! Left to autograd, that composition keeps every tap's partial result alive until the backward
+//! pass: ~3 output-sized tensors per tap, about 20× the output for a 7³ kernel (a CFS fuser at
+//! 128×128×8 peaked at 5.8 GB in its forward). [`conv3d`] therefore wraps it in a custom op that
+//! records one node: the forward runs the composition on detached tensors (the partial results
+//! are freed as it goes), and the backward re-runs it on fresh `Var`s for this layer alone and
+//! takes candle's gradient of that — a per-layer checkpoint that trades one extra forward of the
+//! layer for holding only its input and output (docs/performance.md measures both).
 
-use candle_core::{bail, Result, Tensor};
+use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::Mutex;
+
+use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Storage, Tensor, Var};
 
 use crate::conv2d::{conv2d, conv_backend, fast_path_supported, Conv2dParams, ConvBackend};
 
@@ -50,8 +61,151 @@ impl Conv3dConfig {
     }
 }
 
-/// `conv3d(x, w) (+ bias)`; see the module docs for the layout.
+/// How [`conv3d`] records its gradient.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Conv3dMode {
+    /// One graph node, the layer recomputed in its backward (the default).
+    Checkpoint,
+    /// Plain autograd through the composition (every tap's partial result kept).
+    Composed,
+}
+
+/// 0 = unset (read `COBEV_CONV3D`), 1 = checkpoint, 2 = composed.
+static CONV3D_MODE: AtomicU8 = AtomicU8::new(0);
+
+/// The mode: `COBEV_CONV3D` (`checkpoint`, the default, or `composed`), unless
+/// [`set_conv3d_mode`] chose one.
+pub fn conv3d_mode() -> Conv3dMode {
+    match CONV3D_MODE.load(Ordering::Relaxed) {
+        1 => Conv3dMode::Checkpoint,
+        2 => Conv3dMode::Composed,
+        _ => {
+            let m = match std::env::var("COBEV_CONV3D").as_deref() {
+                Ok("composed") => Conv3dMode::Composed,
+                _ => Conv3dMode::Checkpoint,
+            };
+            set_conv3d_mode(m);
+            m
+        }
+    }
+}
+
+/// Overrides `COBEV_CONV3D` for this process (the benchmark compares both).
+pub fn set_conv3d_mode(m: Conv3dMode) {
+    let v = match m {
+        Conv3dMode::Checkpoint => 1,
+        Conv3dMode::Composed => 2,
+    };
+    CONV3D_MODE.store(v, Ordering::Relaxed);
+}
+
+/// `conv3d(x, w) (+ bias)` with a per-layer checkpointed backward (module docs).
 pub fn conv3d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, cfg: Conv3dConfig) -> Result<Tensor> {
+    if conv3d_mode() == Conv3dMode::Composed {
+        return conv3d_composed(x, w, bias, cfg);
+    }
+    let out = if x.track_op() || w.track_op() {
+        let y = conv3d_composed(&x.detach(), &w.detach(), None, cfg)?.contiguous()?;
+        x.apply_op2(
+            w,
+            Conv3dCheckpoint {
+                cfg,
+                y: Mutex::new(Some(y)),
+            },
+        )?
+    } else {
+        conv3d_composed(x, w, None, cfg)?
+    };
+    match bias {
+        None => Ok(out),
+        Some(bias) => {
+            let o = out.dim(1)?;
+            out.broadcast_add(&bias.reshape((1, o, 1, 1, 1))?)
+        }
+    }
+}
+
+/// The graph node of [`conv3d`]: hands out the output computed without a graph, and
+/// recomputes this layer with one in its backward.
+struct Conv3dCheckpoint {
+    cfg: Conv3dConfig,
+    /// The forward's result, taken by `cpu_fwd` (so the node does not keep a second copy).
+    y: Mutex<Option<Tensor>>,
+}
+
+impl CustomOp2 for Conv3dCheckpoint {
+    fn name(&self) -> &'static str {
+        "conv3d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        _: &CpuStorage,
+        _: &Layout,
+        _: &CpuStorage,
+        _: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let y = self
+            .y
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("conv3d: poisoned lock".into()))?
+            .take()
+            .ok_or_else(|| candle_core::Error::Msg("conv3d: forward run twice".into()))?;
+        let (storage, layout) = y.storage_and_layout();
+        match (&*storage, layout.contiguous_offsets()) {
+            (Storage::Cpu(cs), Some((0, n))) if n == cs_len(cs) => {
+                Ok((cs.clone(), layout.shape().clone()))
+            }
+            _ => bail!("conv3d: the checkpointed op runs on the CPU only"),
+        }
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let xv = if x.track_op() {
+            Some(Var::from_tensor(&x.detach())?)
+        } else {
+            None
+        };
+        let wv = if w.track_op() {
+            Some(Var::from_tensor(&w.detach())?)
+        } else {
+            None
+        };
+        let xt = xv
+            .as_ref()
+            .map_or_else(|| x.detach(), |v| v.as_tensor().clone());
+        let wt = wv
+            .as_ref()
+            .map_or_else(|| w.detach(), |v| v.as_tensor().clone());
+        let y = conv3d_composed(&xt, &wt, None, self.cfg)?;
+        let grads = (y * grad.detach())?.sum_all()?.backward()?;
+        let get = |v: &Option<Var>| v.as_ref().and_then(|v| grads.get(v.as_tensor()).cloned());
+        Ok((get(&xv), get(&wv)))
+    }
+}
+
+fn cs_len(cs: &CpuStorage) -> usize {
+    use candle_core::backend::BackendStorage;
+    match cs.dtype() {
+        candle_core::DType::F32 => cs.as_slice::<f32>().map_or(0, |s| s.len()),
+        candle_core::DType::F64 => cs.as_slice::<f64>().map_or(0, |s| s.len()),
+        _ => 0,
+    }
+}
+
+/// The composition itself (module docs); its autograd keeps every tap's partial result.
+pub fn conv3d_composed(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    cfg: Conv3dConfig,
+) -> Result<Tensor> {
     let (b, c, nx, ny, nz) = x.dims5()?;
     let (o, wc, kx, ky, kz) = w.dims5()?;
     if wc != c {
@@ -221,7 +375,7 @@ pub fn conv3d_naive(
 mod tests {
     use super::*;
     use crate::gradcheck::{check_gradients, seeded_randn, GradCheckConfig};
-    use candle_core::Device;
+    use candle_core::{Device, Var};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -326,6 +480,56 @@ mod tests {
             worst = worst.max(rep.max_abs_err());
         }
         eprintln!("conv3d gradcheck worst abs error {worst:.3e}");
+    }
+
+    type ConvFn<'a> = dyn Fn(&Tensor, &Tensor, Option<&Tensor>) -> Result<Tensor> + 'a;
+
+    /// The checkpointed op gives the composition's gradients, whichever inputs are tracked,
+    /// and the same forward.
+    #[test]
+    fn checkpoint_equals_composition() {
+        let dev = Device::Cpu;
+        let cfg = Conv3dConfig {
+            stride: [1, 1, 2],
+            padding: [1, 1, 1],
+        };
+        let x0 = seeded_randn(&[2, 3, 5, 4, 6], 1, &dev).unwrap();
+        let w0 = seeded_randn(&[4, 3, 3, 3, 3], 2, &dev).unwrap();
+        let b0 = seeded_randn(&[4], 3, &dev).unwrap();
+        let r = seeded_randn(&[2, 4, 5, 4, 3], 4, &dev).unwrap();
+        for (track_x, track_w) in [(true, true), (true, false), (false, true)] {
+            let run = |f: &ConvFn<'_>| {
+                let x = Var::from_tensor(&x0).unwrap();
+                let w = Var::from_tensor(&w0).unwrap();
+                let b = Var::from_tensor(&b0).unwrap();
+                let xt = if track_x {
+                    x.as_tensor().clone()
+                } else {
+                    x0.clone()
+                };
+                let wt = if track_w {
+                    w.as_tensor().clone()
+                } else {
+                    w0.clone()
+                };
+                let y = f(&xt, &wt, Some(b.as_tensor())).unwrap();
+                let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+                let get = |v: &Var| g.get(v.as_tensor()).cloned();
+                (y, get(&x), get(&w), get(&b))
+            };
+            let a = run(&|x, w, b| conv3d(x, w, b, cfg));
+            let c = run(&|x, w, b| conv3d_composed(x, w, b, cfg));
+            assert!(max_abs_diff(&a.0, &c.0) < 1e-13);
+            for (ga, gc) in [(&a.1, &c.1), (&a.2, &c.2), (&a.3, &c.3)] {
+                match (ga, gc) {
+                    (Some(ga), Some(gc)) => assert!(max_abs_diff(ga, gc) < 1e-12),
+                    (None, None) => {}
+                    _ => panic!("gradient presence differs (x {track_x}, w {track_w})"),
+                }
+            }
+            assert_eq!(a.1.is_some(), track_x);
+            assert_eq!(a.2.is_some(), track_w);
+        }
     }
 
     #[test]

@@ -190,6 +190,79 @@ where
     Ok(GradCheckReport { inputs: reports })
 }
 
+/// Checks the gradient of a whole module with respect to its input and every parameter.
+///
+/// The module is built once on a `VarMap` to learn its parameter names and shapes, and every
+/// value is then drawn from the seeded RNG (candle's own init cannot be seeded): weights of
+/// rank ≥ 2 ~ N(0, 1/fan_in), rank-1 `*.weight` (norm γ) ~ 1 + N(0, 0.2²), other rank-1
+/// parameters ~ N(0, 0.1²); buffers (`running_mean` ~ N(0, 0.1²), `running_var` ~ U[0.5, 1.5])
+/// stay constant. Each evaluation rebuilds the module from plain tensors
+/// (`VarBuilder::from_tensors`), so every parameter is one input of the checked function:
+/// input 0 is `x`, then the parameters in name order (returned alongside the report).
+pub fn check_module_gradients<M>(
+    build: &dyn Fn(candle_nn::VarBuilder) -> Result<M>,
+    forward: &dyn Fn(&M, &Tensor) -> Result<Tensor>,
+    x: &Tensor,
+    cfg: &GradCheckConfig,
+) -> Result<(GradCheckReport, Vec<String>)> {
+    use candle_nn::{VarBuilder, VarMap};
+    use rand::Rng;
+    use std::collections::HashMap;
+    let dev = x.device().clone();
+    let vm = VarMap::new();
+    build(VarBuilder::from_varmap(&vm, DType::F64, &dev))?;
+    let mut shapes: Vec<(String, Vec<usize>)> = vm
+        .data()
+        .lock()
+        .map_err(|_| candle_core::Error::Msg("VarMap poisoned".into()))?
+        .iter()
+        .map(|(k, v)| (k.clone(), v.dims().to_vec()))
+        .collect();
+    shapes.sort();
+    let is_buffer = |n: &str| n.ends_with("running_mean") || n.ends_with("running_var");
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed);
+    let mut draw = |shape: &[usize], f: &mut dyn FnMut(&mut ChaCha8Rng) -> f64| -> Result<Tensor> {
+        let n: usize = shape.iter().product();
+        let v: Vec<f64> = (0..n).map(|_| f(&mut rng)).collect();
+        Tensor::from_vec(v, shape, &dev)
+    };
+    let normal = |r: &mut ChaCha8Rng| -> f64 { StandardNormal.sample(r) };
+    let mut buffers = HashMap::new();
+    let mut names = vec!["<input>".to_string()];
+    let mut inputs = vec![x.clone()];
+    for (name, shape) in &shapes {
+        let t = if name.ends_with("running_var") {
+            draw(shape, &mut |r| r.gen_range(0.5..1.5))?
+        } else if is_buffer(name) {
+            draw(shape, &mut |r| 0.1 * normal(r))?
+        } else if shape.len() >= 2 {
+            let fan_in = shape[1..].iter().product::<usize>().max(1) as f64;
+            draw(shape, &mut |r| normal(r) / fan_in.sqrt())?
+        } else if name.ends_with(".weight") {
+            draw(shape, &mut |r| 1.0 + 0.2 * normal(r))?
+        } else {
+            draw(shape, &mut |r| 0.1 * normal(r))?
+        };
+        if is_buffer(name) {
+            buffers.insert(name.clone(), t);
+        } else {
+            names.push(name.clone());
+            inputs.push(t);
+        }
+    }
+    let f = |ts: &[Tensor]| -> Result<Tensor> {
+        let mut map = buffers.clone();
+        for (n, t) in names[1..].iter().zip(&ts[1..]) {
+            map.insert(n.clone(), t.clone());
+        }
+        let m = build(VarBuilder::from_tensors(map, DType::F64, &dev))?;
+        forward(&m, &ts[0])
+    };
+    let rep = check_gradients(f, &inputs, cfg)
+        .map_err(|e| candle_core::Error::Msg(format!("{e}\ninputs: {names:?}")))?;
+    Ok((rep, names))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -676,9 +676,19 @@ mod tests {
     fn gradients_match_finite_differences() {
         let dev = Device::Cpu;
         let mut rng = ChaCha8Rng::seed_from_u64(11);
-        for (case, &(b, v, bins, c, p, voxels)) in
-            [(1, 1, 4, 3, 5, 9), (2, 2, 3, 5, 4, 70)].iter().enumerate()
-        {
+        let mut cases = vec![(1, 1, 4, 3, 5, 9), (2, 2, 3, 5, 4, 70)];
+        // Random shapes too (a third of the points out of the grid, see `random_plans`).
+        for _ in 0..4 {
+            cases.push((
+                rng.gen_range(1..3),
+                rng.gen_range(1..3),
+                rng.gen_range(1..5),
+                rng.gen_range(1..6),
+                rng.gen_range(1..7),
+                rng.gen_range(1..150),
+            ));
+        }
+        for (case, &(b, v, bins, c, p, voxels)) in cases.iter().enumerate() {
             let plans = random_plans(&mut rng, b, v, bins, p, voxels);
             let prob = seeded_randn(&[b, v, bins, p], 30 + case as u64, &dev).unwrap();
             let ctx = seeded_randn(&[b, v, c, p], 40 + case as u64, &dev).unwrap();
@@ -691,7 +701,11 @@ mod tests {
                 },
             )
             .unwrap();
-            assert!(rep.inputs.iter().all(|r| r.max_abs_grad > 0.1), "{rep:?}");
+            // A point only carries gradient when it lands in the grid.
+            let kept: usize = plans.iter().map(|p| p.kept()).sum();
+            if kept > 0 {
+                assert!(rep.inputs.iter().all(|r| r.max_abs_grad > 0.0), "{rep:?}");
+            }
             eprintln!("pooling gradcheck case {case}: {rep:?}");
         }
     }
