@@ -1,8 +1,7 @@
 //! f64 finite-difference checks of CFS and the other fusers: the gradient of every parameter
 //! and of both input volumes, in eval and train mode (train: BatchNorm on batch statistics).
-//! The two volumes travel as one input `cat[D, H]` split inside the forward.
-
-mod module_gradcheck;
+//! The two volumes travel as one input `cat[D, H]` split inside the forward. Every parameter
+//! value comes from the seeded RNG (`check_module_gradients`), so the checks are reproducible.
 
 use candle_core::ModuleT;
 use candle_core::{Result, Tensor};
@@ -10,8 +9,31 @@ use cobev_model::cfs::{Cfs3d, CfsFusion};
 use cobev_model::config::{CfsVariant, FusionConfig, FusionMethod};
 use cobev_model::fusion::Fusion;
 use cobev_model::volume_reduction::VolumeReduce;
-use cobev_ops::gradcheck::seeded_randn;
-use module_gradcheck::{assert_all_touched, check_module};
+use cobev_ops::gradcheck::{
+    check_module_gradients, seeded_randn, GradCheckConfig, GradCheckReport,
+};
+
+fn check_module<M>(
+    build: &dyn Fn(candle_nn::VarBuilder) -> Result<M>,
+    forward: &dyn Fn(&M, &Tensor) -> Result<Tensor>,
+    x: Tensor,
+    max_elems: usize,
+    seed: u64,
+) -> (GradCheckReport, Vec<String>) {
+    let cfg = GradCheckConfig {
+        max_elems_per_input: Some(max_elems),
+        seed,
+        ..Default::default()
+    };
+    check_module_gradients(build, forward, &x, &cfg).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// Every input must have received a non-zero gradient (a check of zeros proves nothing).
+fn assert_all_touched(rep: &GradCheckReport, names: &[String]) {
+    for (r, n) in rep.inputs.iter().zip(names) {
+        assert!(r.max_abs_grad > 0.0, "`{n}` got no gradient: {r:?}");
+    }
+}
 
 fn split(x: &Tensor) -> Result<(Tensor, Tensor)> {
     let c = x.dim(1)? / 2;
