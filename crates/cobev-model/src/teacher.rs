@@ -11,15 +11,46 @@
 //!   ReLU, then Conv 3×3 (C → C, no bias) + BN + ReLU on `cat[camera, LiDAR]` — the fused map
 //!   has the camera map's shape and is the teacher's *low-level* feature;
 //! * BEV encoder and CenterPoint head: the student's, reading the fused map.
+//!
+//! The teacher is generic over the detector through [`BevDetector`] (the two halves of a
+//! detector's forward pass, split at the BEV map), so it *is* the student's structure rather
+//! than a copy of it. Parameter names: the detector's at the root (as in a student checkpoint),
+//! plus `lidar_encoder.*` and `fuser.*`.
 
 use candle_core::{bail, ModuleT, Result, Tensor};
 use candle_nn::VarBuilder;
+use cobev_data::pcd::Point;
 use serde::{Deserialize, Serialize};
 
-use crate::centerpoint_head::ConvModule;
-use crate::config::{in_range, ConfigError};
-use crate::lidar_branch::LidarBranchConfig;
+use crate::bev_distillation::BevLevels;
+use crate::centerpoint_head::{ConvModule, HeadOutput};
+use crate::config::{in_range, ConfigError, Convention, GridConfig};
+use crate::lidar_branch::{LidarBranchConfig, LidarEncoder, LidarVoxelizer};
 use crate::nn::CountParams;
+
+/// A detector's forward pass split at the BEV map: what the teacher shares with the student and
+/// what distillation reads from both.
+pub trait BevDetector {
+    /// Everything the camera branch consumes for a batch (images, cameras, …).
+    type Input;
+    /// The camera branch: input → the BEV map entering the BEV encoder, `[B, C, Y, X]`.
+    fn camera_bev(&self, input: &Self::Input, train: bool) -> Result<Tensor>;
+    /// BEV encoder + head on a BEV map: (the encoder's output `[B, C′, Y, X]`, head outputs).
+    fn encode_bev(&self, bev: &Tensor, train: bool) -> Result<(Tensor, HeadOutput)>;
+    /// C of [`BevDetector::camera_bev`]'s output.
+    fn bev_channels(&self) -> usize;
+}
+
+/// The student's two BEV levels and head outputs (no LiDAR).
+pub fn student_levels<D: BevDetector>(
+    detector: &D,
+    input: &D::Input,
+    train: bool,
+) -> Result<BevLevels> {
+    let low = detector.camera_bev(input, train)?;
+    let (high, head) = detector.encode_bev(&low, train)?;
+    Ok(BevLevels { low, high, head })
+}
 
 /// The teacher's additions to a detector config (the `teacher` section of a training config).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -104,5 +135,80 @@ impl BevFuser {
 impl CountParams for BevFuser {
     fn num_params(&self) -> usize {
         self.layers.iter().map(|l| l.num_params()).sum()
+    }
+}
+
+/// The LiDAR + camera teacher around a detector `D` (see the module docs).
+pub struct Teacher<D> {
+    pub detector: D,
+    pub voxelizer: LidarVoxelizer,
+    pub lidar_encoder: LidarEncoder,
+    pub fuser: BevFuser,
+}
+
+impl<D: BevDetector> Teacher<D> {
+    /// `grid` and `convention` are the detector's (the LiDAR voxels share its x/y cells and index
+    /// rule); `vb` is the model's root, the one `detector` was built on.
+    pub fn new(
+        detector: D,
+        cfg: &TeacherConfig,
+        grid: &GridConfig,
+        convention: Convention,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        cfg.validate()
+            .map_err(|e| candle_core::Error::Msg(format!("teacher config: {e}")))?;
+        let voxelizer = LidarVoxelizer::new(grid, &cfg.lidar, convention);
+        let lidar_encoder =
+            LidarEncoder::new(&cfg.lidar, voxelizer.dims()[2], vb.pp("lidar_encoder"))?;
+        let fuser = BevFuser::new(
+            detector.bev_channels(),
+            cfg.lidar.out_channels,
+            cfg.fuser_kernel,
+            vb.pp("fuser"),
+        )?;
+        Ok(Teacher {
+            detector,
+            voxelizer,
+            lidar_encoder,
+            fuser,
+        })
+    }
+
+    /// The LiDAR BEV map of a batch of clouds (ego frame, after bda), `[B, C_L, Y, X]`, in the
+    /// dtype and on the device of `like`.
+    pub fn lidar_bev(&self, clouds: &[&[Point]], like: &Tensor, train: bool) -> Result<Tensor> {
+        let v = self
+            .voxelizer
+            .voxelize(clouds, like.dtype(), like.device())?;
+        self.lidar_encoder.forward_t(&v, train)
+    }
+
+    /// The teacher's levels: low = the fused map entering the BEV encoder, high = the encoder's
+    /// output, and the head outputs. `clouds[b]` belongs to sample b of `input`.
+    pub fn forward_t(
+        &self,
+        input: &D::Input,
+        clouds: &[&[Point]],
+        train: bool,
+    ) -> Result<BevLevels> {
+        let camera = self.detector.camera_bev(input, train)?;
+        if camera.dim(0)? != clouds.len() {
+            bail!(
+                "teacher: {} camera samples but {} point clouds",
+                camera.dim(0)?,
+                clouds.len()
+            );
+        }
+        let lidar = self.lidar_bev(clouds, &camera, train)?;
+        let low = self.fuser.forward_t(&camera, &lidar, train)?;
+        let (high, head) = self.detector.encode_bev(&low, train)?;
+        Ok(BevLevels { low, high, head })
+    }
+}
+
+impl<D: CountParams> CountParams for Teacher<D> {
+    fn num_params(&self) -> usize {
+        self.detector.num_params() + self.lidar_encoder.num_params() + self.fuser.num_params()
     }
 }
