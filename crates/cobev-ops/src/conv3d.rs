@@ -17,7 +17,9 @@
 //! records one node: the forward runs the composition on detached tensors (the partial results
 //! are freed as it goes), and the backward re-runs it on fresh `Var`s for this layer alone and
 //! takes candle's gradient of that — a per-layer checkpoint that trades one extra forward of the
-//! layer for holding only its input and output (docs/performance.md measures both).
+//! layer for holding only its input and output (docs/performance.md measures both). A conv
+//! with a single Z tap (any kernel on Z′ = 1, the R50 configuration) has nothing to save and
+//! goes through plain autograd.
 
 use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::Mutex;
@@ -101,7 +103,19 @@ pub fn set_conv3d_mode(m: Conv3dMode) {
 
 /// `conv3d(x, w) (+ bias)` with a per-layer checkpointed backward (module docs).
 pub fn conv3d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, cfg: Conv3dConfig) -> Result<Tensor> {
-    if conv3d_mode() == Conv3dMode::Composed {
+    // One tap covering every output slice (e.g. any kernel on Z′ = 1): the composition is a
+    // single conv2d, whose autograd keeps nothing extra, so a checkpoint would only add work.
+    let single_tap = match (x.dims5(), w.dims5()) {
+        (Ok((_, _, _, _, nz)), Ok((_, _, _, _, kz))) => match cfg.out_len(2, nz, kz) {
+            Some(oz) => matches!(
+                z_taps(nz, kz, cfg.stride[2], cfg.padding[2], oz).as_slice(),
+                [(_, 0, hi)] if *hi == oz
+            ),
+            None => false,
+        },
+        _ => false,
+    };
+    if single_tap || conv3d_mode() == Conv3dMode::Composed {
         return conv3d_composed(x, w, bias, cfg);
     }
     let out = if x.track_op() || w.track_op() {
@@ -243,17 +257,7 @@ pub fn conv3d_composed(
     };
 
     let mut out: Option<Tensor> = None;
-    for t in 0..kz {
-        // Output slice j reads input z = j·sz + t − pz; keep the j for which that is inside.
-        let j_lo = if pz > t { (pz - t).div_ceil(sz) } else { 0 };
-        let j_hi = if nz + pz > t {
-            ((nz - 1 + pz - t) / sz + 1).min(oz)
-        } else {
-            0
-        };
-        if j_lo >= j_hi {
-            continue;
-        }
+    for (t, j_lo, j_hi) in z_taps(nz, kz, sz, pz, oz) {
         let n = j_hi - j_lo;
         let z0 = j_lo * sz + t - pz;
         let slab = if sz == 1 || n == 1 {
@@ -290,6 +294,22 @@ pub fn conv3d_composed(
         None => Ok(out),
         Some(bias) => out.broadcast_add(&bias.reshape((1, o, 1, 1, 1))?),
     }
+}
+
+/// The Z taps that reach real input: `(t, j_lo, j_hi)` with output slices `j_lo..j_hi` reading
+/// input `z = j·sz + t − pz` (all inside `0..nz`).
+fn z_taps(nz: usize, kz: usize, sz: usize, pz: usize, oz: usize) -> Vec<(usize, usize, usize)> {
+    (0..kz)
+        .filter_map(|t| {
+            let j_lo = if pz > t { (pz - t).div_ceil(sz) } else { 0 };
+            let j_hi = if nz + pz > t {
+                ((nz - 1 + pz - t) / sz + 1).min(oz)
+            } else {
+                0
+            };
+            (j_lo < j_hi).then_some((t, j_lo, j_hi))
+        })
+        .collect()
 }
 
 /// Every `stride`-th element of `dim`, `len` of them.
