@@ -279,21 +279,45 @@ pub fn check_config(
     state: &CheckpointState,
     model_config: &serde_json::Value,
 ) -> Result<()> {
-    let hash = fingerprint(model_config);
-    if hash == state.config_hash {
+    check_config_ignoring(dir, state, model_config, &[])
+}
+
+/// [`check_config`] with some top-level sections left out of the comparison (settings that do
+/// not change what the weights mean). The stored copy of the config is compared, so the result
+/// does not depend on which sections the fingerprint covered when the checkpoint was written.
+pub fn check_config_ignoring(
+    dir: &Path,
+    state: &CheckpointState,
+    model_config: &serde_json::Value,
+    ignore: &[&str],
+) -> Result<()> {
+    let strip = |v: &serde_json::Value| {
+        let mut v = v.clone();
+        if let Some(m) = v.as_object_mut() {
+            for k in ignore {
+                m.remove(*k);
+            }
+        }
+        v
+    };
+    let (stored, current) = (strip(&state.model_config), strip(model_config));
+    if canonical_json(&stored) == canonical_json(&current) {
+        if fingerprint(&state.model_config) != state.config_hash {
+            return Err(PipelineError::checkpoint(
+                dir,
+                "state.json was edited: its config copy does not match its fingerprint",
+            ));
+        }
         return Ok(());
     }
-    let diff = json_diff(&state.model_config, model_config, 12);
+    let diff = json_diff(&stored, &current, 12);
     Err(PipelineError::checkpoint(
         dir,
         format!(
-            "was made for another model config (fingerprint {} vs {hash}); differing fields: {}",
+            "was made for another model config (fingerprint {} vs {}); differing fields: {}",
             state.config_hash,
-            if diff.is_empty() {
-                "(none visible: the stored config copy was edited)".to_string()
-            } else {
-                diff.join(", ")
-            }
+            fingerprint(model_config),
+            diff.join(", ")
         ),
     ))
 }

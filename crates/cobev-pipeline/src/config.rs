@@ -195,7 +195,7 @@ impl TrainConfig {
         })
     }
 
-    /// The model config as JSON (what checkpoints fingerprint).
+    /// The model config as JSON (stored and fingerprinted in checkpoints).
     pub fn model_json(&self) -> serde_json::Value {
         serde_json::to_value(&self.model).expect("configs serialise")
     }
@@ -231,6 +231,12 @@ impl TrainConfig {
         }
     }
 }
+
+/// Sections of a `DetectorConfig` that do not change what the weights mean: the label, the
+/// decoding and KITTI export thresholds, the training targets and the loss weights. A
+/// checkpoint stays usable when only these change (e.g. a lower score threshold for an
+/// evaluation, or another loss weight for fine-tuning); everything else must match.
+pub const NOT_IN_WEIGHTS: [&str; 4] = ["name", "decode", "targets", "loss"];
 
 fn invalid(path: &Path, msg: impl Into<String>) -> PipelineError {
     DataError::invalid(path, msg).into()

@@ -196,6 +196,9 @@ pub struct RunSpec {
     /// budget (the demo). The stopping step then depends on the machine's speed; the steps
     /// themselves do not.
     pub deadline: Option<Instant>,
+    /// Top-level model-config sections a resumed run may change (see
+    /// [`checkpoint::check_config_ignoring`]).
+    pub ignore_keys: Vec<&'static str>,
 }
 
 /// What a run did.
@@ -290,7 +293,7 @@ where
         }
         (true, Some(dir)) => {
             let st = checkpoint::read_state(&dir)?;
-            checkpoint::check_config(&dir, &st, &run.model_config)?;
+            checkpoint::check_config_ignoring(&dir, &st, &run.model_config, &run.ignore_keys)?;
             if st.seed != opts.seed {
                 tracing::warn!(
                     "resuming with the checkpoint's seed {} (the config says {})",

@@ -124,6 +124,7 @@ fn spec(dir: &Path, resume: bool, hidden: usize) -> RunSpec {
         train_config: serde_json::json!({"note": "test"}),
         progress: false,
         deadline: None,
+        ignore_keys: Vec::new(),
     }
 }
 
