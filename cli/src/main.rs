@@ -27,6 +27,8 @@ enum Command {
     Eval(cmd::eval::Args),
     /// Print a frame's calibration and objects; write its boxes on the image and in BEV (PNG).
     Inspect(cmd::inspect::Args),
+    /// Parameter counts of a detector config, per module (no weights are allocated).
+    ModelInfo(cmd::model_info::Args),
     /// Generate the synthetic roadside dataset in the DAIR-V2X-I native layout.
     Synth(cmd::synth::Args),
 }
@@ -46,6 +48,7 @@ fn main() -> anyhow::Result<()> {
         Command::Demo(a) => cmd::demo::run(a),
         Command::Eval(a) => cmd::eval::run(a),
         Command::Inspect(a) => cmd::inspect::run(a),
+        Command::ModelInfo(a) => cmd::model_info::run(a),
         Command::Synth(a) => cmd::synth::run(a),
     }
 }

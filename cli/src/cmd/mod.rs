@@ -4,4 +4,5 @@ pub mod classes;
 pub mod demo;
 pub mod eval;
 pub mod inspect;
+pub mod model_info;
 pub mod synth;

@@ -141,7 +141,8 @@ pub enum FusionMethod {
     Concat,
     /// Channel Attention₃D (`channel` → ChannelFusion).
     Ca3d,
-    /// Spatial Attention₃D: a per-voxel weight map. The notes identify it with VisFuser.
+    /// Spatial Attention₃D: a per-voxel weight map from a CBAM spatial gate (fusion.rs; no
+    /// released module — the notes guess VisFuser, which is `VisFuser` here).
     Sa3d,
     /// VisFuser, hard-wired in the released `CoBEV` model (`models/cobev.py`).
     VisFuser,
@@ -329,6 +330,8 @@ pub struct LiftingConfig {
     pub context_channels: usize,
     /// DepthHeightNet's mid channels (its input is the image neck's output).
     pub mid_channels: usize,
+    /// Dropout probability after each ASPP (the reference's 0.5; active in training only).
+    pub aspp_dropout: f64,
 }
 
 impl Default for LiftingConfig {
@@ -337,6 +340,7 @@ impl Default for LiftingConfig {
             mode: LiftingMode::Hybrid,
             context_channels: 80,
             mid_channels: 512,
+            aspp_dropout: 0.5,
         }
     }
 }
@@ -344,7 +348,22 @@ impl Default for LiftingConfig {
 impl LiftingConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         in_range("context_channels", self.context_channels, 1, 1024)?;
-        in_range("mid_channels", self.mid_channels, 1, 4096)
+        in_range("mid_channels", self.mid_channels, 1, 4096)?;
+        if self.mid_channels & 3 != 0 {
+            return Err(ConfigError::new(
+                "mid_channels",
+                self.mid_channels,
+                "a multiple of 4 (the DCN has 4 groups)",
+            ));
+        }
+        if !(0.0..1.0).contains(&self.aspp_dropout) {
+            return Err(ConfigError::new(
+                "aspp_dropout",
+                self.aspp_dropout,
+                "a probability in [0, 1)",
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -907,11 +926,11 @@ impl DetectorConfig {
                 ));
             }
         }
-        if self.lifting.mode == LiftingMode::Hybrid && !nz.is_power_of_two() {
+        if self.lifting.mode == LiftingMode::Hybrid && !(1..=8).contains(&nz) {
             return Err(ConfigError::new(
                 "grid.z_bound",
                 format!("{nz} cells"),
-                "a power of two number of z cells (volume reduction halves z until 1)",
+                "1 to 8 z cells (volume reduction's three stride-2 convs must reach 1)",
             ));
         }
         if self.grid.x_bound[2] != self.grid.y_bound[2] {

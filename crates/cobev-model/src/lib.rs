@@ -26,6 +26,7 @@
 //! default, `Reference` for parity with the PyTorch code and its trained weights).
 
 pub mod backbone;
+pub mod batch;
 pub mod bev_distillation;
 pub mod bev_encoder;
 pub mod camera_aware_hybrid_lifting;
@@ -33,6 +34,7 @@ pub mod centerpoint_head;
 pub mod cfs;
 pub mod config;
 pub mod decode;
+pub mod detector;
 pub mod frustum;
 pub mod fusion;
 pub mod image_norm;
@@ -41,6 +43,7 @@ pub mod lifting_geometry;
 pub mod losses;
 pub mod neck;
 pub mod nn;
+pub mod param_count;
 pub mod partial_pillar_pooling;
 pub mod targets;
 pub mod teacher;

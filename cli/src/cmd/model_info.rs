@@ -1,0 +1,47 @@
+//! `cobev model-info`: parameter counts of a detector config, per module, computed without
+//! allocating the weights.
+
+use std::path::PathBuf;
+
+use cobev_model::config::DetectorConfig;
+use cobev_model::detector::module_report;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Detector config (JSON, e.g. configs/dair_r50_128x128.json).
+    #[arg(long)]
+    config: PathBuf,
+    /// Also list each module's direct sub-modules.
+    #[arg(long)]
+    detail: bool,
+}
+
+fn millions(n: usize) -> String {
+    format!("{:.3} M", n as f64 / 1e6)
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let cfg = DetectorConfig::from_json_file(&a.config)?;
+    let (rows, total) = module_report(&cfg)?;
+    println!("{} ({})", a.config.display(), cfg.name);
+    println!("{:<46} {:>12} {:>11}  what", "module", "parameters", "");
+    for r in &rows {
+        if r.params == 0 && r.children.is_empty() {
+            continue;
+        }
+        println!(
+            "{:<46} {:>12} {:>11}  {}",
+            r.path,
+            r.params,
+            millions(r.params),
+            r.what
+        );
+        if a.detail {
+            for (c, n) in &r.children {
+                println!("  {:<44} {:>12} {:>11}", c, n, millions(*n));
+            }
+        }
+    }
+    println!("{:<46} {:>12} {:>11}", "total", total, millions(total));
+    Ok(())
+}
