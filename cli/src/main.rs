@@ -21,16 +21,24 @@ enum Command {
     Bench(cmd::bench::Args),
     /// Print the class mappings of the DAIR-V2X-I and Rope3D benchmarks.
     Classes(cmd::classes::Args),
-    /// Generate the synthetic set and inspect a few frames (training/evaluation to follow).
+    /// The main job: synthetic set, a few minutes of training, evaluation, overlays, analyses.
     Demo(cmd::demo::Args),
+    /// Write a deployment bundle (folded BatchNorm, f32/f16 weights, fixed-camera tables).
+    Export(cmd::export::Args),
     /// Evaluate KITTI-format prediction folders with a benchmark's protocol.
     Eval(cmd::eval::Args),
+    /// Run a deployment bundle on images (KITTI rows and overlay PNGs).
+    Infer(cmd::infer::Args),
     /// Print a frame's calibration and objects; write its boxes on the image and in BEV (PNG).
     Inspect(cmd::inspect::Args),
     /// Parameter counts of a detector config, per module (no weights are allocated).
     ModelInfo(cmd::model_info::Args),
+    /// Robustness sweep of a checkpoint under seeded calibration noise (focal, roll, pitch).
+    Perturb(cmd::perturb::Args),
     /// Generate the synthetic roadside dataset in the DAIR-V2X-I native layout.
     Synth(cmd::synth::Args),
+    /// Train the detector of a config (checkpoints, metrics log, loss curve; --resume).
+    Train(cmd::train::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -47,8 +55,12 @@ fn main() -> anyhow::Result<()> {
         Command::Classes(a) => cmd::classes::run(a),
         Command::Demo(a) => cmd::demo::run(a),
         Command::Eval(a) => cmd::eval::run(a),
+        Command::Export(a) => cmd::export::run(a),
+        Command::Infer(a) => cmd::infer::run(a),
         Command::Inspect(a) => cmd::inspect::run(a),
         Command::ModelInfo(a) => cmd::model_info::run(a),
+        Command::Perturb(a) => cmd::perturb::run(a),
         Command::Synth(a) => cmd::synth::run(a),
+        Command::Train(a) => cmd::train::run(a),
     }
 }

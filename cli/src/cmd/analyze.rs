@@ -51,17 +51,38 @@ pub struct Args {
     /// Write the plot as a PNG.
     #[arg(long)]
     pub png: Option<PathBuf>,
+    /// Checkpoint mode: analyse trained models (repeat for several models on one figure, e.g.
+    /// depth-only vs height-only vs hybrid). Needs their training configs: --config (one for
+    /// all) or --train-config per checkpoint.
+    #[arg(long)]
+    pub checkpoint: Vec<PathBuf>,
+    /// Training config of each --checkpoint, in order.
+    #[arg(long)]
+    pub train_config: Vec<PathBuf>,
+    /// Figure label of each --checkpoint [default: the checkpoint's run folder name].
+    #[arg(long)]
+    pub label: Vec<String>,
+    /// Split to run the models on (checkpoint mode).
+    #[arg(long, default_value = "val")]
+    pub split: String,
+    /// Only the first N frames of the split (checkpoint mode).
+    #[arg(long)]
+    pub limit: Option<usize>,
+    /// Output folder of checkpoint mode: <by>.json, <by>.txt, <by>.png.
+    #[arg(long, default_value = "runs/analyze")]
+    pub out: PathBuf,
 }
 
-pub fn run(a: Args) -> anyhow::Result<()> {
-    let mut cfg = a.input.config()?;
-    // The binned analyses are AP only.
-    cfg.rope3d = None;
-    let by = match a.by.as_str() {
+fn bin_by(a: &Args) -> anyhow::Result<BinBy> {
+    Ok(match a.by.as_str() {
         "range" => BinBy::Range,
         "height" => BinBy::Height,
         other => bail!("--by {other}: expected range or height"),
-    };
+    })
+}
+
+/// The binning of the flags.
+fn bin_spec(a: &Args, by: BinBy) -> anyhow::Result<BinSpec> {
     let mut spec = match by {
         BinBy::Range => BinSpec::range(),
         BinBy::Height => BinSpec::height(),
@@ -78,7 +99,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     spec.min_centre = a.min;
     spec.max_centre = a.max;
     spec.validate()?;
-    let mut sel = ApSelect::headline(&cfg);
+    Ok(spec)
+}
+
+/// The plotted AP of the flags, checked against the evaluation config.
+fn selection(a: &Args, cfg: &mut cobev_eval::EvalConfig) -> anyhow::Result<ApSelect> {
+    let mut sel = ApSelect::headline(cfg);
     sel.difficulty = a.difficulty.clone();
     if let Some(s) = &a.setting {
         sel.setting = s.clone();
@@ -106,6 +132,80 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if !cfg.ap_metrics.contains(&sel.ap_metric) {
         cfg.ap_metrics.push(sel.ap_metric);
     }
+    Ok(sel)
+}
+
+fn run_checkpoints(a: &Args, by: BinBy) -> anyhow::Result<()> {
+    use cobev_pipeline::config::TrainConfig;
+    use cobev_pipeline::run::{analyze_checkpoints, AnalysisInput};
+    let configs: Vec<PathBuf> = match (a.train_config.len(), &a.input.config) {
+        (0, Some(c)) => vec![c.clone(); a.checkpoint.len()],
+        (1, _) => vec![a.train_config[0].clone(); a.checkpoint.len()],
+        (n, _) if n == a.checkpoint.len() => a.train_config.clone(),
+        _ => bail!(
+            "give one training config (--config or --train-config) for all checkpoints, or one              --train-config per --checkpoint ({} checkpoints, {} configs)",
+            a.checkpoint.len(),
+            a.train_config.len()
+        ),
+    };
+    if !a.label.is_empty() && a.label.len() != a.checkpoint.len() {
+        bail!(
+            "{} --label values for {} checkpoints",
+            a.label.len(),
+            a.checkpoint.len()
+        );
+    }
+    let mut inputs = Vec::new();
+    for (i, (ck, cp)) in a.checkpoint.iter().zip(&configs).enumerate() {
+        let label = a.label.get(i).cloned().unwrap_or_else(|| {
+            // runs/<name>/checkpoints/step-…: the run folder's name.
+            ck.ancestors()
+                .nth(2)
+                .and_then(|p| p.file_name())
+                .map(|n| n.to_string_lossy().to_string())
+                .unwrap_or_else(|| ck.display().to_string())
+        });
+        inputs.push(AnalysisInput {
+            label,
+            checkpoint: ck.clone(),
+            config: TrainConfig::from_file(cp)?,
+        });
+    }
+    let spec = bin_spec(a, by)?;
+    let mut eval_cfg = cobev_pipeline::run::eval_config(&inputs[0].config)?;
+    let sel = selection(a, &mut eval_cfg)?;
+    let stem = match by {
+        BinBy::Range => "range",
+        BinBy::Height => "height",
+    };
+    let run = cobev_pipeline::run::AnalyzeRun {
+        split: a.split.clone(),
+        spec,
+        sel: Some(sel.clone()),
+        limit: a.limit,
+        out_dir: a.out.clone(),
+        stem: stem.to_string(),
+        progress: true,
+    };
+    let (runs, json, png) = analyze_checkpoints(&inputs, &run)?;
+    for r in &runs {
+        println!("== {} ==", r.label);
+        print!("{}", r.result.table(&sel));
+    }
+    eprintln!("written: {} and {}", json.display(), png.display());
+    Ok(())
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let by = bin_by(&a)?;
+    if !a.checkpoint.is_empty() {
+        return run_checkpoints(&a, by);
+    }
+    let mut cfg = a.input.config()?;
+    // The binned analyses are AP only.
+    cfg.rope3d = None;
+    let spec = bin_spec(&a, by)?;
+    let sel = selection(&a, &mut cfg)?;
     let (frames, warnings) = a.input.load(&cfg)?;
     let mut r = analyze(&frames, &cfg, &spec)?;
     r.warnings.splice(0..0, warnings);

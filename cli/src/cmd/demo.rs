@@ -1,21 +1,53 @@
 use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
 
+use anyhow::Context;
 use cobev_data::dair::DairDataset;
 use cobev_data::sample::Source;
+use cobev_eval::binned::{ApSelect, BinSpec};
+use cobev_pipeline::analysis::{analyze_run, camera_heights, write_analysis};
+use cobev_pipeline::config::TrainConfig;
+use cobev_pipeline::run::{eval_checkpoint, train_config, EvalRun, TrainRun};
 use cobev_synth::{generate, SynthConfig, SynthSummary};
+use cobev_viz::{BoxKind, FrameBox};
 
 use super::inspect;
 
-/// The main job on the embedded synthetic dataset. First version: generate the default
-/// synthetic set and inspect a few frames; training and evaluation steps are appended here.
+/// The tiny detector and its training recipe on the synthetic set (the files of `configs/`,
+/// embedded so the demo runs from any folder).
+const TINY_MODEL: &str = include_str!("../../../configs/tiny.json");
+const TINY_TRAIN: &str = include_str!("../../../configs/train/tiny_synth.json");
+
+/// Where the demo's starting checkpoint lives in the repository (see its README.md for the
+/// command that made it).
+fn bundled_checkpoint() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../assets/demo-checkpoint")
+}
+
+/// The main job on the embedded synthetic dataset: generate the set, inspect a few frames,
+/// train the tiny config for a few minutes, evaluate on the val split, draw the detections and
+/// the range/height analyses, and print where everything went.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Run folder: the dataset goes to <out>/data, pictures to <out>/inspect.
+    /// Run folder: data/, inspect/, train/, eval/, overlays/, analysis/ (train/ is recreated).
     #[arg(long, default_value = "runs/demo")]
     pub out: PathBuf,
     /// Seed of the synthetic set.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Training budget in minutes (wall clock).
+    #[arg(long, default_value_t = 4.0)]
+    pub train_minutes: f64,
+    /// Start from this checkpoint of the tiny config [default: the repository's
+    /// assets/demo-checkpoint when present, else from scratch].
+    #[arg(long)]
+    pub init_from: Option<PathBuf>,
+    /// Train from the seeded initialisation even if a bundled checkpoint exists.
+    #[arg(long)]
+    pub from_scratch: bool,
+    /// Only generate and inspect (no training).
+    #[arg(long)]
+    pub no_train: bool,
 }
 
 /// Step 1: the default synthetic set.
@@ -49,9 +81,147 @@ fn step_inspect(out: &Path, data: &SynthSummary) -> anyhow::Result<Vec<PathBuf>>
     Ok(written)
 }
 
+/// The demo's training config: the tiny recipe pointed at the demo's data.
+fn demo_config(out: &Path, data: &SynthSummary) -> anyhow::Result<TrainConfig> {
+    let mut cfg: serde_json::Value = serde_json::from_str(TINY_TRAIN)?;
+    let model: serde_json::Value = serde_json::from_str(TINY_MODEL)?;
+    let root = std::path::absolute(&data.root)?;
+    let split = root.join(cobev_synth::SPLIT_FILE);
+    cfg["model"] = model;
+    for s in ["train", "val"] {
+        cfg["data"][s]["root"] = serde_json::json!(root);
+        cfg["data"][s]["split_file"] = serde_json::json!(split);
+    }
+    let path = out.join("train.json");
+    cobev_data::error::write_atomic(&path, serde_json::to_string_pretty(&cfg)?.as_bytes())?;
+    Ok(TrainConfig::from_file(&path)?)
+}
+
+/// Pictures of the first val frames: GT (thin) and detections (thick, with scores).
+fn step_overlays(
+    out: &Path,
+    cfg: &TrainConfig,
+    frames: &[cobev_eval::FrameLabels],
+) -> anyhow::Result<Vec<PathBuf>> {
+    let ds = cfg.split_spec("val")?.open()?;
+    let mut written = Vec::new();
+    for (i, f) in frames.iter().enumerate().take(4) {
+        let s = ds.load(i)?;
+        let mut boxes = cobev_viz::sample_boxes(&s);
+        for o in &f.pred {
+            if let Some(cb) = o.cam_box() {
+                boxes.push(FrameBox {
+                    ebox: Some(cb.to_ego(&s.calib)),
+                    bbox: Some(o.bbox),
+                    class: o.kind.clone(),
+                    kind: BoxKind::Prediction,
+                    score: o.score,
+                });
+            }
+        }
+        let title = format!("{} GT + detections", s.id);
+        let panel = cobev_viz::inspect_panel(&s.image, &s.calib, &boxes, &[], &title);
+        let p = out.join("overlays").join(format!("{}.png", s.id));
+        cobev_viz::save_png(&panel, &p)?;
+        written.push(p);
+    }
+    Ok(written)
+}
+
 pub fn run(a: Args) -> anyhow::Result<()> {
+    let t0 = Instant::now();
     let data = step_data(&a.out, a.seed)?;
     step_inspect(&a.out, &data)?;
-    println!("demo run folder: {}", a.out.display());
+    if a.no_train {
+        println!("demo run folder: {}", a.out.display());
+        return Ok(());
+    }
+    let cfg = demo_config(&a.out, &data)?;
+    let init = match (&a.init_from, a.from_scratch) {
+        (Some(p), _) => Some(p.clone()),
+        (None, false) if bundled_checkpoint().join("state.json").is_file() => {
+            Some(bundled_checkpoint())
+        }
+        _ => None,
+    };
+    match &init {
+        Some(p) => println!("training from {} for {} min", p.display(), a.train_minutes),
+        None => println!(
+            "training from scratch for {} min (no bundled checkpoint)",
+            a.train_minutes
+        ),
+    }
+    let train_dir = a.out.join("train");
+    if train_dir.exists() {
+        std::fs::remove_dir_all(&train_dir)
+            .with_context(|| format!("clearing {}", train_dir.display()))?;
+    }
+    let summary = train_config(
+        &cfg,
+        &TrainRun {
+            out_dir: train_dir.clone(),
+            resume: false,
+            progress: true,
+            max_steps: None,
+            init_from: init,
+            deadline: Some(Instant::now() + Duration::from_secs_f64(a.train_minutes * 60.0)),
+        },
+    )?;
+    let ckpt = summary
+        .last_checkpoint
+        .clone()
+        .context("training wrote no checkpoint")?;
+    println!(
+        "trained {} steps in {:.0} s ({:.2} samples/s)",
+        summary.losses.len(),
+        summary.wall_s,
+        summary.samples_per_s
+    );
+
+    let eval = eval_checkpoint(
+        &cfg,
+        &ckpt,
+        &EvalRun {
+            split: "val".into(),
+            out_dir: a.out.join("eval"),
+            progress: true,
+            ..Default::default()
+        },
+    )?;
+    let h = cobev_pipeline::run::headline_json(&eval.result);
+    println!("val {} {}: {}", h["protocol"], h["headline"], h["ap"]);
+
+    let overlays = step_overlays(&a.out, &cfg, &eval.frames)?;
+
+    let eval_cfg = cobev_pipeline::run::eval_config(&cfg)?;
+    let sel = ApSelect::headline(&eval_cfg);
+    let heights = camera_heights(&cfg.data.train.open()?)?;
+    let adir = a.out.join("analysis");
+    let mut analysis = Vec::new();
+    for (stem, spec) in [("range", BinSpec::range()), ("height", BinSpec::height())] {
+        let r = analyze_run("tiny", &eval.frames, &eval_cfg, &spec, Some(&heights))?;
+        let (_, png) = write_analysis(&[r], &eval_cfg.classes, &sel, &adir, stem)?;
+        analysis.push(png);
+    }
+
+    println!(
+        "\ndemo finished in {:.0} s; run folder {}:",
+        t0.elapsed().as_secs_f64(),
+        a.out.display()
+    );
+    println!("  dataset        {}", data.root.display());
+    println!("  inspections    {}", a.out.join("inspect").display());
+    println!("  checkpoint     {}", ckpt.display());
+    println!("  metrics log    {}", summary.metrics_log.display());
+    println!("  loss curve     {}", summary.loss_curve.display());
+    println!("  predictions    {}", eval.pred_dir.display());
+    println!(
+        "  evaluation     {} / {}",
+        eval.report_txt.display(),
+        eval.report_json.display()
+    );
+    for p in overlays.iter().chain(&analysis) {
+        println!("  picture        {}", p.display());
+    }
     Ok(())
 }

@@ -8,16 +8,28 @@ use cobev_eval::{evaluate, load_for_config, EvalConfig, FolderSpec, FrameLabels,
 /// Inputs shared by `cobev eval` and `cobev analyze`.
 #[derive(clap::Args)]
 pub struct InputArgs {
-    /// Prediction folder: one KITTI label file per frame (16 columns, score last).
-    #[arg(long)]
-    pub pred: PathBuf,
-    /// Ground-truth folder (label_2), same file names.
-    #[arg(long)]
-    pub gt: PathBuf,
+    /// Prediction folder: one KITTI label file per frame (16 columns, score last). Not with
+    /// --checkpoint, which predicts itself.
+    #[arg(
+        long,
+        required_unless_present = "checkpoint",
+        conflicts_with = "checkpoint"
+    )]
+    pub pred: Option<PathBuf>,
+    /// Ground-truth folder (label_2), same file names. Not with --checkpoint, which reads the
+    /// dataset of its training config.
+    #[arg(
+        long,
+        required_unless_present = "checkpoint",
+        conflicts_with = "checkpoint"
+    )]
+    pub gt: Option<PathBuf>,
     /// Benchmark protocol: dair-v2x-i, rope3d or kitti.
     #[arg(long, default_value = "dair-v2x-i")]
     pub protocol: String,
     /// A JSON evaluation config (see data-specs/eval-json.md); replaces the protocol preset.
+    /// With --checkpoint: the checkpoint's *training* config instead (its `data` section gives
+    /// the splits and its `eval` section the protocol).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Rope3D denorm folder (`<id>.txt` = `a b c d`): needed by the similarity metrics and
@@ -67,21 +79,31 @@ impl InputArgs {
         Ok(cfg)
     }
 
-    pub fn spec(&self, cfg: &EvalConfig) -> FolderSpec {
-        FolderSpec {
-            gt: self.gt.clone(),
-            pred: self.pred.clone(),
+    /// The prediction and GT folders (folder mode; clap makes them required there).
+    fn folders(&self) -> anyhow::Result<(&PathBuf, &PathBuf)> {
+        match (&self.pred, &self.gt) {
+            (Some(p), Some(g)) => Ok((p, g)),
+            _ => bail!("--pred and --gt are needed (or --checkpoint with --config)"),
+        }
+    }
+
+    pub fn spec(&self, cfg: &EvalConfig) -> anyhow::Result<FolderSpec> {
+        let (pred, gt) = self.folders()?;
+        Ok(FolderSpec {
+            gt: gt.clone(),
+            pred: pred.clone(),
             denorm: self.denorm.clone(),
             calib: self.calib.clone(),
             ids_from: cfg.ids_from,
-        }
+        })
     }
 
     /// Loads the folders with a progress bar; loader warnings are logged and returned.
     pub fn load(&self, cfg: &EvalConfig) -> anyhow::Result<(Vec<FrameLabels>, Vec<String>)> {
+        let (pred, gt) = self.folders()?;
         let list_dir = match cfg.ids_from {
-            IdsFrom::Gt => &self.gt,
-            IdsFrom::Pred => &self.pred,
+            IdsFrom::Gt => gt,
+            IdsFrom::Pred => pred,
         };
         let n = count_txt(list_dir);
         let pb = indicatif::ProgressBar::new(n as u64);
@@ -91,7 +113,7 @@ impl InputArgs {
             )
             .unwrap(),
         );
-        let r = load_for_config(&self.spec(cfg), cfg, &|| pb.inc(1));
+        let r = load_for_config(&self.spec(cfg)?, cfg, &|| pb.inc(1));
         pb.finish_and_clear();
         let (frames, warnings) = r?;
         for w in &warnings {
@@ -140,9 +162,87 @@ pub struct Args {
     /// Print the effective configuration as JSON and exit (a starting point for --config).
     #[arg(long)]
     pub print_config: bool,
+    #[command(flatten)]
+    pub model: CheckpointArgs,
+}
+
+/// Checkpoint mode of `cobev eval`: run a trained model over a split of its dataset.
+#[derive(clap::Args)]
+pub struct CheckpointArgs {
+    /// A checkpoint folder (or a file in it) of `cobev train`; needs --config (the training
+    /// config). Predictions go to <out>/pred, the report to <out>/eval.json and eval.txt.
+    #[arg(long, requires = "config")]
+    pub checkpoint: Option<PathBuf>,
+    /// Split: train, val, homologous, heterologous (Rope3D protocols, or the split of that
+    /// name in the dataset's split file), a file of frame ids, or another split name.
+    #[arg(long, default_value = "val", requires = "checkpoint")]
+    pub split: String,
+    /// Evaluate only objects in a distance band LO-HI metres (e.g. 0-100, 100-200 as for the
+    /// paper's CoBEV* row): GT outside ignored, predictions outside dropped.
+    #[arg(long, requires = "checkpoint")]
+    pub range: Option<String>,
+    /// Distance measure of --range: ego-x (the BEV grid's forward axis, default), camera or
+    /// bev-radius.
+    #[arg(long, default_value = "ego-x", requires = "range")]
+    pub range_measure: String,
+    /// Only the first N frames of the split.
+    #[arg(long, requires = "checkpoint")]
+    pub limit: Option<usize>,
+    /// Output folder of checkpoint mode.
+    #[arg(long, default_value = "runs/eval", requires = "checkpoint")]
+    pub out: PathBuf,
+}
+
+fn run_checkpoint(a: &Args, ckpt: &Path) -> anyhow::Result<()> {
+    use cobev_pipeline::evaluation::RangeBand;
+    let cfg_path = a
+        .input
+        .config
+        .as_ref()
+        .context("--checkpoint needs --config (the training config)")?;
+    let cfg = cobev_pipeline::config::TrainConfig::from_file(cfg_path)?;
+    let range = match &a.model.range {
+        Some(r) => {
+            let m = cobev_eval::binned::DistanceMeasure::parse(&a.model.range_measure)
+                .with_context(|| {
+                    format!(
+                        "--range-measure {}: expected ego-x, camera or bev-radius",
+                        a.model.range_measure
+                    )
+                })?;
+            Some(RangeBand::parse(r, m)?)
+        }
+        None => None,
+    };
+    let run = cobev_pipeline::run::EvalRun {
+        split: a.model.split.clone(),
+        out_dir: a.model.out.clone(),
+        range,
+        limit: a.model.limit,
+        batch_size: None,
+        progress: true,
+    };
+    let o = cobev_pipeline::run::eval_checkpoint(&cfg, ckpt, &run)?;
+    print!("{}", o.result.table());
+    eprintln!(
+        "{} frames at {:.2} frames/s; predictions in {}, report {} and {}",
+        o.result.num_frames,
+        o.frames_per_s,
+        o.pred_dir.display(),
+        o.report_json.display(),
+        o.report_txt.display()
+    );
+    if let Some(p) = &a.json {
+        write_json(p, &o.result.to_json())?;
+        eprintln!("results written to {}", p.display());
+    }
+    Ok(())
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    if let Some(ckpt) = a.model.checkpoint.clone() {
+        return run_checkpoint(&a, &ckpt);
+    }
     let mut cfg = a.input.config()?;
     if a.no_similarity {
         cfg.rope3d = None;

@@ -18,6 +18,8 @@
 //! * [`model`]: the detector's seeded construction, checkpoint loading, training, loading and
 //!   inference adapters.
 //! * [`run`]: one entry point per `cobev` subcommand.
+//! * [`export`]: deployment bundles (folded BatchNorm, f32/f16 weights, fixed-camera index
+//!   tables) and running them on images.
 //! * [`analysis`]: range- and camera-height-binned AP of one or several models on one figure.
 
 pub mod analysis;
@@ -27,12 +29,15 @@ pub mod clip;
 pub mod config;
 pub mod error;
 pub mod evaluation;
+pub mod export;
 pub mod inference;
 pub mod init;
 pub mod loader;
 pub mod metrics;
+pub mod model;
 pub mod optim;
 pub mod robustness;
+pub mod run;
 pub mod schedule;
 pub mod train;
 

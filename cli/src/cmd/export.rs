@@ -1,0 +1,105 @@
+use std::path::PathBuf;
+
+use anyhow::{bail, Context};
+use cobev_pipeline::config::TrainConfig;
+use cobev_pipeline::export::{camera_from_kitti, camera_of_frame, export, ExportOptions};
+
+/// Write a deployment bundle: BatchNorm folded into the convolutions, weights as safetensors
+/// (f32 or f16), the model config and, for a fixed roadside camera, its lifting/pooling index
+/// tables.
+#[derive(clap::Args)]
+pub struct Args {
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// The training config of the checkpoint.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// The fixed camera: a KITTI calib file (P2 + Tr_velo_to_cam; give --image-size), or a
+    /// frame id of the config's dataset (its calibration and image size).
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// Image size WxH of a --camera calib file.
+    #[arg(long)]
+    pub image_size: Option<String>,
+    /// Store the weights as f16 (half the size; outputs then differ from the checkpoint's by
+    /// f16 rounding).
+    #[arg(long)]
+    pub f16: bool,
+    /// Bundle folder (written atomically).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// Parses `WxH`.
+pub fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .with_context(|| format!("--image-size {s}: expected WxH, e.g. 1920x1080"))?;
+    let (w, h): (u32, u32) = (
+        w.parse()
+            .with_context(|| format!("--image-size {s}: bad width"))?,
+        h.parse()
+            .with_context(|| format!("--image-size {s}: bad height"))?,
+    );
+    if w == 0 || h == 0 {
+        bail!("--image-size {s}: width and height must be positive");
+    }
+    Ok((w, h))
+}
+
+/// The camera of a `--camera` argument.
+pub fn camera(
+    arg: &str,
+    image_size: Option<&str>,
+    cfg: Option<&TrainConfig>,
+) -> anyhow::Result<cobev_data::frames::CameraCalib> {
+    let p = std::path::Path::new(arg);
+    if p.is_file() {
+        let size = image_size
+            .context("--camera with a calib file needs --image-size WxH")
+            .and_then(parse_size)?;
+        return Ok(camera_from_kitti(p, size)?);
+    }
+    let cfg = cfg.with_context(|| format!("--camera {arg}: no such calib file"))?;
+    for split in ["val", "train"] {
+        if let Ok(ds) = cobev_pipeline::run::open_split(cfg, split) {
+            if ds.ids().iter().any(|i| i == arg) {
+                return Ok(camera_of_frame(&ds, arg)?);
+            }
+        }
+    }
+    bail!("--camera {arg}: neither a calib file nor a frame id of the config's dataset")
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let cfg = TrainConfig::from_file(&a.config)?;
+    let camera = match &a.camera {
+        Some(c) => Some(camera(c, a.image_size.as_deref(), Some(&cfg))?),
+        None => None,
+    };
+    let protocol = cobev_pipeline::run::eval_config(&cfg)?.protocol;
+    let info = export(
+        &a.checkpoint,
+        &cfg.model,
+        &ExportOptions {
+            camera,
+            f16: a.f16,
+            protocol,
+        },
+        &a.out,
+    )?;
+    println!(
+        "bundle {}: {} weights, {} BatchNorms folded, {} kept ({}){}",
+        a.out.display(),
+        info.dtype,
+        info.folded.len(),
+        info.unfolded_batchnorms.len(),
+        info.unfolded_batchnorms.join(", "),
+        if info.camera.is_some() {
+            ", with the fixed camera's index tables"
+        } else {
+            ""
+        }
+    );
+    Ok(())
+}

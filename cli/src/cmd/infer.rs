@@ -1,0 +1,43 @@
+use std::path::PathBuf;
+
+use cobev_pipeline::export::{infer_images, load_bundle};
+
+/// Run a deployment bundle on images: KITTI rows (<out>/<stem>.txt) and overlays
+/// (<out>/<stem>.png).
+#[derive(clap::Args)]
+pub struct Args {
+    /// Bundle folder written by `cobev export`.
+    #[arg(long)]
+    pub bundle: PathBuf,
+    /// Images of the bundle's fixed camera (or of --camera).
+    #[arg(required = true)]
+    pub images: Vec<PathBuf>,
+    /// Camera of the images when the bundle has none: a KITTI calib file (P2 +
+    /// Tr_velo_to_cam); the image size is the first image's.
+    #[arg(long)]
+    pub camera: Option<PathBuf>,
+    #[arg(long, default_value = "runs/infer")]
+    pub out: PathBuf,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let bundle = load_bundle(&a.bundle)?;
+    let calib = match &a.camera {
+        Some(c) => {
+            let size = cobev_data::image_io::image_size(&a.images[0])?;
+            Some(cobev_pipeline::export::camera_from_kitti(c, size)?)
+        }
+        None => None,
+    };
+    let out = infer_images(&bundle, &a.images, calib.as_ref(), &a.out)?;
+    for o in &out {
+        println!(
+            "{}: {} detections → {} , {}",
+            o.image.display(),
+            o.rows.len(),
+            o.labels.display(),
+            o.overlay.display()
+        );
+    }
+    Ok(())
+}

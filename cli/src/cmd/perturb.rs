@@ -1,0 +1,64 @@
+use std::path::PathBuf;
+
+use cobev_data::perturb::PerturbConfig;
+use cobev_pipeline::config::TrainConfig;
+use cobev_pipeline::inference::InferOptions;
+use cobev_pipeline::robustness::{conditions, SweepOptions};
+use cobev_pipeline::run::perturb_checkpoint;
+
+/// The paper's robustness sweep: evaluate a checkpoint under seeded calibration noise (focal
+/// scale ~ N(1, 0.2), roll and pitch ~ N(0°, 1.67°), image warped consistently).
+#[derive(clap::Args)]
+pub struct Args {
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// The training config of the checkpoint.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Disturb the focal length. With none of --focal/--roll/--pitch, the paper's six rows.
+    #[arg(long)]
+    pub focal: bool,
+    #[arg(long)]
+    pub roll: bool,
+    #[arg(long)]
+    pub pitch: bool,
+    /// Independent draws per disturbed row (the table shows their mean).
+    #[arg(long, default_value_t = 1)]
+    pub trials: usize,
+    /// Seed of the draws (trial t uses seed + t).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value = "val")]
+    pub split: String,
+    /// Only the first N frames of the split.
+    #[arg(long)]
+    pub limit: Option<usize>,
+    /// Folder for robustness.json and robustness.txt.
+    #[arg(long, default_value = "runs/perturb")]
+    pub out: PathBuf,
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let cfg = TrainConfig::from_file(&a.config)?;
+    let opts = SweepOptions {
+        conditions: conditions(a.focal, a.roll, a.pitch),
+        trials: a.trials,
+        seed: a.seed,
+        noise: PerturbConfig::default(),
+        infer: InferOptions {
+            limit: a.limit,
+            progress: !a.quiet,
+            ..Default::default()
+        },
+    };
+    let r = perturb_checkpoint(&cfg, &a.checkpoint, &a.split, &opts, &a.out)?;
+    print!("{}", r.table());
+    println!(
+        "written: {} and {}",
+        a.out.join("robustness.json").display(),
+        a.out.join("robustness.txt").display()
+    );
+    Ok(())
+}

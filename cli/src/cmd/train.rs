@@ -1,0 +1,66 @@
+use std::path::PathBuf;
+
+use anyhow::Context;
+use cobev_pipeline::config::TrainConfig;
+use cobev_pipeline::run::{train_config, TrainRun};
+
+/// Train the detector of a config (AdamW, the reference LR schedule, gradient clipping,
+/// ida/bda/camera-perturbation augmentation, periodic validation, atomic checkpoints).
+#[derive(clap::Args)]
+pub struct Args {
+    /// Training config (JSON; see docs/cli.md and configs/).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Run folder: checkpoints/, metrics.jsonl, loss.png, train_config.json.
+    #[arg(long, default_value = "runs/train")]
+    pub out: PathBuf,
+    /// Continue from the run folder's latest checkpoint (same loss trace as without the
+    /// interruption).
+    #[arg(long)]
+    pub resume: bool,
+    /// Stop after this many optimizer steps in total (overrides `train.max_steps`).
+    #[arg(long)]
+    pub max_steps: Option<u64>,
+    /// Start from the weights of this checkpoint (same model config) with a fresh optimizer.
+    #[arg(long)]
+    pub init_from: Option<PathBuf>,
+    /// Wall-clock budget in minutes: stop (with a checkpoint) after the step that uses it up.
+    #[arg(long)]
+    pub minutes: Option<f64>,
+    /// No progress bar (logs only).
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let cfg = TrainConfig::from_file(&a.config)?;
+    let deadline = match a.minutes {
+        Some(m) if m.is_finite() && m > 0.0 => {
+            Some(std::time::Instant::now() + std::time::Duration::from_secs_f64(m * 60.0))
+        }
+        Some(m) => anyhow::bail!("--minutes {m}: expected a positive number"),
+        None => None,
+    };
+    let s = train_config(
+        &cfg,
+        &TrainRun {
+            out_dir: a.out.clone(),
+            resume: a.resume,
+            progress: !a.quiet,
+            max_steps: a.max_steps,
+            init_from: a.init_from.clone(),
+            deadline,
+        },
+    )
+    .with_context(|| format!("training {}", a.config.display()))?;
+    println!(
+        "trained to step {} in {:.1} s ({:.2} samples/s)",
+        s.global_step, s.wall_s, s.samples_per_s
+    );
+    if let Some(c) = &s.last_checkpoint {
+        println!("checkpoint:  {}", c.display());
+    }
+    println!("metrics log: {}", s.metrics_log.display());
+    println!("loss curve:  {}", s.loss_curve.display());
+    Ok(())
+}

@@ -1,0 +1,418 @@
+//! The training and inference pipeline through the real binary, on a generated synthetic set
+//! and the tiny config: train → checkpoint → (kill) → resume → eval → perturb → export →
+//! infer, and the bad-input errors. A few optimizer steps only; nothing about accuracy or time
+//! is asserted here (see scripts/learning_benchmark.sh).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+fn cobev() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_cobev"));
+    c.env("RUST_LOG", "warn");
+    c
+}
+
+fn run(args: &[&str]) -> Output {
+    cobev().args(args).output().expect("run cobev")
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = run(args);
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "cobev {args:?} failed:\n{text}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    text
+}
+
+/// Runs a command that must fail cleanly; returns its stderr.
+fn fails(args: &[&str]) -> String {
+    let out = run(args);
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(!out.status.success(), "cobev {args:?} should fail");
+    assert!(!err.contains("panicked"), "cobev {args:?} panicked:\n{err}");
+    err
+}
+
+fn json(p: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// (step, loss) of every training record of a run.
+fn trace(run: &Path) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["kind"] == "train")
+        .map(|v| (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap()))
+        .collect()
+}
+
+/// The tiny model config, with decoding opened up so that an (almost) untrained model still
+/// writes KITTI rows to compare.
+fn model_config() -> serde_json::Value {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs/tiny.json");
+    let mut m = json(&p);
+    m["decode"]["score_threshold"] = 0.0.into();
+    m["decode"]["kitti_score_threshold"] = 0.0.into();
+    m["decode"]["max_num"] = 30.into();
+    m["decode"]["post_max_size"] = 30.into();
+    m
+}
+
+struct Setup {
+    _dir: tempfile::TempDir,
+    root: PathBuf,
+    data: PathBuf,
+    config: PathBuf,
+}
+
+fn setup() -> Setup {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().to_path_buf();
+    let data = root.join("data");
+    ok(&[
+        "synth",
+        "--out",
+        s(&data),
+        "--intersections",
+        "2",
+        "--frames-per-intersection",
+        "4",
+        "--heterologous-every",
+        "0",
+        "--val-every",
+        "2",
+        "--image-scale",
+        "0.5",
+    ]);
+    let split = data.join("single-infrastructure-split-data.json");
+    let spec = |split_name: &str| {
+        serde_json::json!({"format": "dair", "root": data, "split": split_name,
+                           "split_file": split})
+    };
+    let cfg = serde_json::json!({
+        "model": model_config(),
+        "data": {"train": spec("train"), "val": spec("val")},
+        "train": {"epochs": 3, "batch_size": 2, "seed": 0, "lr": 0.001,
+                  "schedule": {"milestones": [2], "gamma": 0.5},
+                  "checkpoint_every_steps": 1, "val_every_epochs": 0, "prefetch": 1},
+        "eval": {"protocol": "dair-v2x-i"}
+    });
+    let config = root.join("train.json");
+    std::fs::write(&config, serde_json::to_string_pretty(&cfg).unwrap()).unwrap();
+    Setup {
+        _dir: dir,
+        root,
+        data,
+        config,
+    }
+}
+
+fn checkpoint(run: &Path, step: u64) -> PathBuf {
+    run.join("checkpoints").join(format!("step-{step:08}"))
+}
+
+#[test]
+fn train_kill_resume_eval_perturb_export_infer() {
+    let t = setup();
+    let c = s(&t.config);
+
+    // An uninterrupted run of 4 steps.
+    let full = t.root.join("full");
+    let out = ok(&[
+        "train",
+        "--config",
+        c,
+        "--out",
+        s(&full),
+        "--max-steps",
+        "4",
+        "--quiet",
+    ]);
+    assert!(out.contains("trained to step 4"), "{out}");
+    let full_trace = trace(&full);
+    assert_eq!(full_trace.len(), 4);
+    assert!(full_trace.iter().all(|p| p.1.is_finite()));
+    assert!(full.join("loss.png").is_file());
+    let st = json(&checkpoint(&full, 4).join("state.json"));
+    assert_eq!(st["global_step"], 4);
+    assert!(st["optimizer"]["steps"].as_object().unwrap().len() > 10);
+
+    // The same run killed (SIGKILL) once its step-2 checkpoint exists, then resumed.
+    let killed = t.root.join("killed");
+    let mut child = cobev()
+        .args([
+            "train",
+            "--config",
+            c,
+            "--out",
+            s(&killed),
+            "--max-steps",
+            "4",
+            "--quiet",
+        ])
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while !checkpoint(&killed, 2).join("state.json").is_file() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(600),
+            "no checkpoint after 10 min"
+        );
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("training ended before it was killed: {status}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    ok(&[
+        "train",
+        "--config",
+        c,
+        "--out",
+        s(&killed),
+        "--resume",
+        "--max-steps",
+        "4",
+        "--quiet",
+    ]);
+    assert_eq!(trace(&killed), full_trace, "resumed trace differs");
+    let leftovers: Vec<String> = std::fs::read_dir(killed.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+        .filter(|n| n.starts_with('.'))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+    // Without --resume an existing run is not overwritten.
+    let err = fails(&[
+        "train",
+        "--config",
+        c,
+        "--out",
+        s(&killed),
+        "--max-steps",
+        "1",
+    ]);
+    assert!(err.contains("--resume"), "{err}");
+
+    // Evaluation of the checkpoint on the val split.
+    let ck = checkpoint(&full, 4);
+    let ev = t.root.join("eval");
+    let text = ok(&[
+        "eval",
+        "--checkpoint",
+        s(&ck),
+        "--config",
+        c,
+        "--split",
+        "val",
+        "--out",
+        s(&ev),
+    ]);
+    assert!(text.contains("AP|R40"), "{text}");
+    let r = json(&ev.join("eval.json"));
+    assert_eq!(r["protocol"], "dair-v2x-i");
+    assert_eq!(r["num_frames"], 4);
+    let preds: Vec<PathBuf> = std::fs::read_dir(ev.join("pred"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(preds.len(), 4);
+    for p in &preds {
+        let rows = cobev_data::kitti::read_labels(p).unwrap();
+        assert!(rows.iter().all(|o| o.score.is_some()));
+    }
+    let ev2 = t.root.join("eval-range");
+    ok(&[
+        "eval",
+        "--checkpoint",
+        s(&ck),
+        "--config",
+        c,
+        "--split",
+        "val",
+        "--range",
+        "0-30",
+        "--out",
+        s(&ev2),
+    ]);
+    let w = json(&ev2.join("eval.json"))["warnings"].to_string();
+    assert!(w.contains("range 0–30 m"), "{w}");
+
+    // Robustness sweep: clean and roll rows.
+    let pt = t.root.join("perturb");
+    let text = ok(&[
+        "perturb",
+        "--checkpoint",
+        s(&ck),
+        "--config",
+        c,
+        "--roll",
+        "--trials",
+        "1",
+        "--limit",
+        "2",
+        "--out",
+        s(&pt),
+    ]);
+    assert!(text.contains("clean") && text.contains("roll"), "{text}");
+    let r = json(&pt.join("robustness.json"));
+    let rows: Vec<&str> = r["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(rows, ["clean", "roll"]);
+
+    // Export with the fixed camera of a val frame, then run the bundle on that frame's image.
+    let first = preds
+        .iter()
+        .map(|p| p.file_stem().unwrap().to_string_lossy().to_string())
+        .min()
+        .unwrap();
+    let bundle = t.root.join("bundle");
+    ok(&[
+        "export",
+        "--checkpoint",
+        s(&ck),
+        "--config",
+        c,
+        "--camera",
+        &first,
+        "--out",
+        s(&bundle),
+    ]);
+    let info = json(&bundle.join("bundle.json"));
+    assert!(info["folded"].as_array().unwrap().len() > 40);
+    assert!(bundle.join("camera_tables.safetensors").is_file());
+    let img = t.data.join(format!("image/{first}.jpg"));
+    let inf = t.root.join("infer");
+    ok(&["infer", "--bundle", s(&bundle), s(&img), "--out", s(&inf)]);
+    assert!(inf.join(format!("{first}.png")).is_file());
+    let mine = cobev_data::kitti::read_labels(inf.join(format!("{first}.txt"))).unwrap();
+    let theirs = cobev_data::kitti::read_labels(ev.join(format!("pred/{first}.txt"))).unwrap();
+    assert!(!theirs.is_empty());
+    assert_eq!(mine.len(), theirs.len());
+    let key = |o: &cobev_data::kitti::KittiObject| -> Vec<f64> {
+        let mut v = vec![o.score.unwrap(), o.h, o.w, o.l, o.rotation_y];
+        v.extend(o.location);
+        v
+    };
+    let mut a: Vec<Vec<f64>> = mine.iter().map(key).collect();
+    let mut b: Vec<Vec<f64>> = theirs.iter().map(key).collect();
+    a.sort_by(|x, y| x.partial_cmp(y).unwrap());
+    b.sort_by(|x, y| x.partial_cmp(y).unwrap());
+    for (x, y) in a.iter().zip(&b) {
+        for (u, v) in x.iter().zip(y) {
+            assert!((u - v).abs() <= 2e-3, "bundle {x:?} vs checkpoint {y:?}");
+        }
+    }
+}
+
+#[test]
+fn bad_inputs_are_clear_errors_without_partial_checkpoints() {
+    let t = setup();
+    let base: serde_json::Value = json(&t.config);
+
+    // Bad config values: named, nothing written.
+    for (section, key, value) in [
+        ("train", "batch_size", serde_json::json!(0)),
+        ("train", "batch_size", serde_json::json!(1)),
+        ("train", "lr", serde_json::json!(-1.0)),
+    ] {
+        let mut bad = base.clone();
+        bad[section][key] = value;
+        let p = t.root.join("bad.json");
+        std::fs::write(&p, bad.to_string()).unwrap();
+        let out = t.root.join("run-bad");
+        let err = fails(&["train", "--config", s(&p), "--out", s(&out)]);
+        assert!(
+            err.contains(&format!("{section}.{key}")) && err.contains("bad.json"),
+            "{err}"
+        );
+        assert!(!out.exists());
+    }
+
+    // A dataset with a missing image: named before anything is written.
+    let img = t.data.join("image/000000.jpg");
+    let saved = std::fs::read(&img).unwrap();
+    std::fs::remove_file(&img).unwrap();
+    let out = t.root.join("run-missing");
+    let err = fails(&["train", "--config", s(&t.config), "--out", s(&out)]);
+    assert!(
+        err.contains("000000.jpg") && err.contains("missing"),
+        "{err}"
+    );
+    assert!(!out.join("checkpoints").exists());
+    std::fs::write(&img, saved).unwrap();
+
+    // A checkpoint evaluated with another model config.
+    let run = t.root.join("run");
+    ok(&[
+        "train",
+        "--config",
+        s(&t.config),
+        "--out",
+        s(&run),
+        "--max-steps",
+        "1",
+        "--quiet",
+    ]);
+    let mut other = base.clone();
+    other["model"]["head"]["head_conv"] = 8.into();
+    let p2 = t.root.join("other.json");
+    std::fs::write(&p2, other.to_string()).unwrap();
+    let ck = checkpoint(&run, 1);
+    let err = fails(&[
+        "eval",
+        "--checkpoint",
+        s(&ck),
+        "--config",
+        s(&p2),
+        "--out",
+        s(&t.root.join("e")),
+    ]);
+    assert!(
+        err.contains("another model config") && err.contains("head.head_conv"),
+        "{err}"
+    );
+    // …and resumed with it: refused, the run folder unchanged.
+    let err = fails(&["train", "--config", s(&p2), "--out", s(&run), "--resume"]);
+    assert!(err.contains("head.head_conv"), "{err}");
+    let names: Vec<String> = std::fs::read_dir(run.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+        .collect();
+    assert_eq!(names, ["step-00000001"]);
+    // Decoding thresholds are not part of what the weights mean: a changed one is accepted.
+    let mut loose = base.clone();
+    loose["model"]["decode"]["kitti_score_threshold"] = 0.3.into();
+    let p3 = t.root.join("loose.json");
+    std::fs::write(&p3, loose.to_string()).unwrap();
+    ok(&[
+        "eval",
+        "--checkpoint",
+        s(&ck),
+        "--config",
+        s(&p3),
+        "--limit",
+        "1",
+        "--out",
+        s(&t.root.join("e3")),
+    ]);
+    // Not a checkpoint at all.
+    let err = fails(&["eval", "--checkpoint", s(&t.data), "--config", s(&t.config)]);
+    assert!(err.contains("state.json"), "{err}");
+}

@@ -1,0 +1,267 @@
+//! The CoBEV detector in the pipeline: seeded construction, checkpoint loading, the training
+//! adapter ([`DetectorTrainee`]), the augmenting batch loader ([`SampleLoader`]) and the
+//! inference adapter ([`DetectorPredictor`]).
+
+use std::path::Path;
+use std::sync::{Arc, Mutex, MutexGuard};
+
+use candle_core::{DType, Device, Var};
+use candle_nn::VarMap;
+use cobev_data::augment::{aug_rng, AugmentConfig, RngStream};
+use cobev_data::kitti::KittiObject;
+use cobev_data::sample::{ClassList, Dataset, Sample};
+use cobev_eval::Protocol;
+use cobev_model::batch::{Batch, SampleAugmentation};
+use cobev_model::config::DetectorConfig;
+use cobev_model::decode::{to_kitti, KittiExport};
+use cobev_model::detector::Detector;
+use cobev_model::nn::Dropout;
+use rayon::prelude::*;
+
+use crate::checkpoint::{self, CheckpointState};
+use crate::config::NOT_IN_WEIGHTS;
+use crate::error::{PipelineError, Result};
+use crate::inference::{perturb_sample, InferFrame, Predictor};
+use crate::init::seeded_var_builder;
+use crate::loader::mix64;
+use crate::train::{BatchLoader, Losses, TrainModel};
+
+/// A detector with seeded weights (a pure function of `seed` and the parameter names).
+pub fn build(cfg: &DetectorConfig, seed: u64) -> Result<(VarMap, Detector)> {
+    let vm = VarMap::new();
+    let vb = seeded_var_builder(&vm, seed, DType::F32, &Device::Cpu);
+    let det = Detector::new(cfg.clone(), vb)?;
+    Ok((vm, det))
+}
+
+/// A detector with the weights of checkpoint `path` (a checkpoint folder or a file in it),
+/// after checking that the checkpoint was made for `cfg`.
+pub fn from_checkpoint(
+    path: &Path,
+    cfg: &DetectorConfig,
+) -> Result<(VarMap, Detector, CheckpointState)> {
+    let dir = checkpoint::resolve(path)?;
+    let state = checkpoint::read_state(&dir)?;
+    let model_json = serde_json::to_value(cfg).expect("configs serialise");
+    checkpoint::check_config_ignoring(&dir, &state, &model_json, &NOT_IN_WEIGHTS)?;
+    let (vm, det) = build(cfg, state.seed)?;
+    checkpoint::load_model(&dir, &vm)?;
+    Ok((vm, det, state))
+}
+
+/// The training side of the detector. Dropout masks are keyed by (seed, step), so a resumed run
+/// draws the masks the uninterrupted run drew.
+pub struct DetectorTrainee {
+    det: Mutex<Detector>,
+    seed: u64,
+}
+
+impl DetectorTrainee {
+    pub fn new(det: Detector, seed: u64) -> Self {
+        DetectorTrainee {
+            det: Mutex::new(det),
+            seed,
+        }
+    }
+
+    pub fn detector(&self) -> MutexGuard<'_, Detector> {
+        match self.det.lock() {
+            Ok(g) => g,
+            Err(p) => p.into_inner(),
+        }
+    }
+
+    pub fn into_inner(self) -> Detector {
+        match self.det.into_inner() {
+            Ok(d) => d,
+            Err(p) => p.into_inner(),
+        }
+    }
+}
+
+impl TrainModel for DetectorTrainee {
+    type Batch = Batch;
+
+    fn losses(&self, batch: &Batch) -> Result<Losses> {
+        let det = self.detector();
+        let l = det.forward_train(batch)?;
+        let mut heat = Vec::new();
+        let mut bbox = Vec::new();
+        for t in &l.tasks {
+            heat.push(t.heatmap.clone());
+            bbox.push(t.bbox.clone());
+        }
+        let sum = |v: Vec<candle_core::Tensor>| -> Result<candle_core::Tensor> {
+            Ok(candle_core::Tensor::stack(&v, 0)?.sum_all()?.detach())
+        };
+        let mut parts = std::collections::BTreeMap::new();
+        parts.insert("heatmap".to_string(), sum(heat)?);
+        parts.insert("bbox".to_string(), sum(bbox)?);
+        Ok(Losses {
+            total: l.total,
+            parts,
+        })
+    }
+
+    fn begin_step(&self, global_step: u64) {
+        let mut det = self.detector();
+        let net = &mut det.depth_height_net;
+        for (k, branch) in [net.depth.as_mut(), net.height.as_mut()]
+            .into_iter()
+            .enumerate()
+        {
+            if let Some(b) = branch {
+                let p = b.aspp.dropout.p();
+                let seed = mix64(self.seed ^ mix64(global_step.wrapping_mul(2) + k as u64));
+                if let Ok(d) = Dropout::new(p, seed) {
+                    b.aspp.dropout = d;
+                }
+            }
+        }
+    }
+
+    fn trainable_vars(&self, varmap: &VarMap) -> Vec<(String, Var)> {
+        self.detector().trainable_vars(varmap)
+    }
+}
+
+/// Loads training batches: decode, camera-perturbation augmentation, random ida and bda (all
+/// drawn from `aug_rng(epoch_seed, sample, stream)`), then the model's [`Batch`].
+pub struct SampleLoader {
+    ds: Arc<Dataset>,
+    aug: AugmentConfig,
+    model: DetectorConfig,
+}
+
+impl SampleLoader {
+    pub fn new(ds: Arc<Dataset>, aug: AugmentConfig, model: DetectorConfig) -> Self {
+        SampleLoader { ds, aug, model }
+    }
+
+    /// One training sample with its augmentation drawn.
+    pub fn sample(&self, i: usize, epoch_seed: u64) -> Result<(Sample, SampleAugmentation)> {
+        let mut s = self.ds.load(i)?;
+        let p = self.aug.perturbation.sample(&mut aug_rng(
+            epoch_seed,
+            i as u64,
+            RngStream::Perturbation,
+        ));
+        perturb_sample(&mut s, &p, self.aug.perturbation.warp)?;
+        let ida = self.aug.ida.sample(
+            s.image.dimensions(),
+            true,
+            &mut aug_rng(epoch_seed, i as u64, RngStream::Ida),
+        );
+        let bda = self
+            .aug
+            .bda
+            .sample(true, &mut aug_rng(epoch_seed, i as u64, RngStream::Bda));
+        Ok((s, SampleAugmentation { ida, bda }))
+    }
+}
+
+impl BatchLoader for SampleLoader {
+    type Batch = Batch;
+
+    fn num_samples(&self) -> usize {
+        self.ds.len()
+    }
+
+    fn load(&self, indices: &[usize], epoch_seed: u64) -> Result<Batch> {
+        let items = indices
+            .par_iter()
+            .map(|&i| self.sample(i, epoch_seed))
+            .collect::<Result<Vec<_>>>()?;
+        let (samples, augs): (Vec<Sample>, Vec<SampleAugmentation>) = items.into_iter().unzip();
+        Ok(Batch::from_samples(
+            &samples,
+            &augs,
+            &self.ds.options().classes,
+            &self.model,
+            &Device::Cpu,
+        )?)
+    }
+}
+
+/// The `result2kitti` export of a benchmark (class map and score threshold).
+pub fn kitti_export(protocol: Protocol, cfg: &DetectorConfig) -> KittiExport {
+    let base = match protocol {
+        Protocol::Rope3d => KittiExport::rope3d(),
+        _ => KittiExport::dair(),
+    };
+    KittiExport {
+        score_threshold: cfg.decode.kitti_score_threshold,
+        ..base
+    }
+}
+
+/// Inference with a detector: the test-time ida, `forward_infer`, then the KITTI rows in the
+/// camera frame of each frame's original calibration.
+pub struct DetectorPredictor<'a> {
+    pub det: &'a Detector,
+    pub classes: ClassList,
+    pub export: KittiExport,
+    pub batch_size: usize,
+}
+
+impl<'a> DetectorPredictor<'a> {
+    pub fn new(det: &'a Detector, ds: &Dataset, protocol: Protocol, batch_size: usize) -> Self {
+        Self::with_classes(det, ds.options().classes.clone(), protocol, batch_size)
+    }
+
+    /// With the class list the frames' objects index (irrelevant for frames without objects).
+    pub fn with_classes(
+        det: &'a Detector,
+        classes: ClassList,
+        protocol: Protocol,
+        batch_size: usize,
+    ) -> Self {
+        DetectorPredictor {
+            export: kitti_export(protocol, det.config()),
+            det,
+            classes,
+            batch_size: batch_size.max(1),
+        }
+    }
+
+    /// The batch of frames as the network sees them at test time.
+    pub fn batch(&self, frames: &[InferFrame]) -> Result<Batch> {
+        let cfg = self.det.config();
+        let samples: Vec<Sample> = frames.iter().map(|f| f.sample.clone()).collect();
+        let augs: Vec<SampleAugmentation> = samples
+            .iter()
+            .map(|s| SampleAugmentation::test_time(s.image.dimensions(), cfg))
+            .collect();
+        Ok(Batch::from_samples(
+            &samples,
+            &augs,
+            &self.classes,
+            cfg,
+            &Device::Cpu,
+        )?)
+    }
+}
+
+impl Predictor for DetectorPredictor<'_> {
+    fn batch_size(&self) -> usize {
+        self.batch_size
+    }
+
+    fn predict(&self, frames: &[InferFrame]) -> Result<Vec<Vec<KittiObject>>> {
+        let batch = self.batch(frames)?;
+        let dets = self.det.forward_infer(&batch)?;
+        if dets.len() != frames.len() {
+            return Err(PipelineError::invalid(format!(
+                "the detector returned {} results for {} frames",
+                dets.len(),
+                frames.len()
+            )));
+        }
+        let names = self.det.config().head.class_names();
+        Ok(dets
+            .iter()
+            .zip(frames)
+            .map(|(d, f)| to_kitti(d, &names, &f.original_calib, &self.export))
+            .collect())
+    }
+}

@@ -1,0 +1,451 @@
+//! The pipeline's entry points, one per `cobev` subcommand: train a config, evaluate a
+//! checkpoint on a split, sweep calibration noise, analyse by range or camera height. The CLI
+//! only parses arguments and calls these.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use cobev_data::kitti_layout::read_id_list;
+use cobev_data::rope3d::Rope3dProtocol;
+use cobev_data::sample::{Dataset, DatasetFormat, Source};
+use cobev_data::DataError;
+use cobev_eval::binned::{ApSelect, BinSpec};
+use cobev_eval::{EvalConfig, EvalResult};
+use serde_json::json;
+
+use crate::analysis::{analyze_run, camera_heights, write_analysis, AnalysisRun};
+use crate::config::TrainConfig;
+use crate::error::{PipelineError, Result};
+use crate::evaluation::{evaluate, evaluate_in_range, headline_table, write_report, RangeBand};
+use crate::inference::{run_inference, InferOptions};
+use crate::model::{build, from_checkpoint, DetectorPredictor, DetectorTrainee, SampleLoader};
+use crate::robustness::{sweep, SweepOptions, SweepResult};
+use crate::train::{train, RunSpec, RunSummary};
+
+/// Sizes the thread pools (rayon for loading and candle's elementwise ops, gemm through
+/// `RAYON_NUM_THREADS`). Only the first call in a process has an effect.
+pub fn configure_threads(n: Option<usize>) {
+    let Some(n) = n else { return };
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
+    if rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .build_global()
+        .is_err()
+    {
+        tracing::debug!("the rayon pool was already configured");
+    }
+}
+
+/// Checks that every file a split needs exists before anything is written, so a dataset with
+/// missing files fails at once with the list of what is missing (at most 10 named).
+pub fn check_files(ds: &Dataset) -> Result<()> {
+    let mut missing = Vec::new();
+    let mut count = 0usize;
+    let mut note = |p: PathBuf| {
+        if !p.is_file() {
+            count += 1;
+            if missing.len() < 10 {
+                missing.push(p.display().to_string());
+            }
+        }
+    };
+    for id in ds.ids() {
+        match ds.source() {
+            Source::Dair(d) => {
+                note(d.image_path(id)?);
+                note(d.intrinsic_path(id)?);
+                note(d.extrinsic_path(id)?);
+                note(d.label_path(id, ds.options().dair_labels)?);
+            }
+            Source::Rope3d(d) => {
+                // `image_path` itself fails when no image folder holds the frame.
+                note(d.image_path(id)?);
+                note(d.calib_path(id)?);
+                note(d.denorm_path(id)?);
+                note(d.label_path(id)?);
+            }
+            Source::Kitti(d) => {
+                note(d.image_path(id));
+                note(d.calib_path(id));
+                note(d.label_path(id));
+            }
+        }
+    }
+    if count > 0 {
+        return Err(DataError::invalid(
+            ds.source().root(),
+            format!(
+                "{count} file(s) of the split are missing: {}{}",
+                missing.join(", "),
+                if count > missing.len() { ", …" } else { "" }
+            ),
+        )
+        .into());
+    }
+    Ok(())
+}
+
+/// Opens the dataset of a split: `train`, `val`, `homologous` / `heterologous` (Rope3D: that
+/// protocol's val split; other layouts: the split of that name, e.g. the synthetic set's
+/// held-out intersections), the path of a file listing frame ids (one per line, any frames of
+/// the dataset), or another split name of the layout.
+pub fn open_split(cfg: &TrainConfig, split: &str) -> Result<Arc<Dataset>> {
+    let as_file = Path::new(split);
+    if as_file.is_file() {
+        let base = cfg
+            .split_spec("val")
+            .unwrap_or_else(|_| cfg.data.train.clone());
+        let all = cobev_data::sample::DatasetSpec {
+            split: "all".into(),
+            ..base
+        }
+        .open()?;
+        let ids = read_id_list(as_file)?;
+        let known: std::collections::HashSet<&str> = all.ids().iter().map(String::as_str).collect();
+        let unknown: Vec<&String> = ids.iter().filter(|i| !known.contains(i.as_str())).collect();
+        if !unknown.is_empty() {
+            return Err(DataError::invalid(
+                as_file,
+                format!(
+                    "{} id(s) not in the dataset {}: {}",
+                    unknown.len(),
+                    all.source().root().display(),
+                    unknown
+                        .iter()
+                        .take(10)
+                        .map(|s| s.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            )
+            .into());
+        }
+        return Ok(Arc::new(Dataset::new(
+            all.source().clone(),
+            ids,
+            all.options().clone(),
+        )));
+    }
+    let spec = match split {
+        "homologous" | "heterologous" => {
+            let base = cfg
+                .split_spec("val")
+                .unwrap_or_else(|_| cfg.data.train.clone());
+            if base.format == DatasetFormat::Rope3d {
+                cobev_data::sample::DatasetSpec {
+                    split: "val".into(),
+                    rope3d_protocol: if split == "homologous" {
+                        Rope3dProtocol::Homologous
+                    } else {
+                        Rope3dProtocol::Heterologous
+                    },
+                    ..base
+                }
+            } else {
+                cobev_data::sample::DatasetSpec {
+                    split: split.into(),
+                    ..base
+                }
+            }
+        }
+        other => cfg.split_spec(other)?,
+    };
+    Ok(Arc::new(spec.open()?))
+}
+
+/// The evaluation config of a training config.
+pub fn eval_config(cfg: &TrainConfig) -> Result<EvalConfig> {
+    cfg.eval.resolve(cfg.data.train.format, &cfg.base_dir())
+}
+
+/// The headline numbers of a result as JSON (`{class: [easy, moderate, hard]}` and a label).
+pub fn headline_json(r: &EvalResult) -> serde_json::Value {
+    let h = &r.config.headline;
+    let mut m = serde_json::Map::new();
+    for (c, row) in r.ap.classes.iter().zip(headline_table(r)) {
+        m.insert(c.clone(), json!(row));
+    }
+    json!({
+        "protocol": r.protocol.name(),
+        "headline": format!("{} {} AP|{}", h.setting, h.metric.name(), h.ap_metric.name()),
+        "difficulties": r.ap.difficulties,
+        "ap": m,
+        "num_frames": r.num_frames,
+    })
+}
+
+/// Options of [`train_config`].
+#[derive(Debug, Clone)]
+pub struct TrainRun {
+    pub out_dir: PathBuf,
+    pub resume: bool,
+    pub progress: bool,
+    /// Overrides `train.max_steps` (budgeted runs).
+    pub max_steps: Option<u64>,
+    /// Start from these weights (a checkpoint) instead of the seeded initialisation; the
+    /// optimizer starts fresh. Ignored on `resume`.
+    pub init_from: Option<PathBuf>,
+    /// Wall-clock budget: stop with a checkpoint after the step that passes it.
+    pub deadline: Option<std::time::Instant>,
+}
+
+/// `cobev train`: trains the detector of `cfg` (see the `train` module for the loop).
+pub fn train_config(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
+    configure_threads(cfg.threads);
+    let train_ds = Arc::new(cfg.data.train.open()?);
+    check_files(&train_ds)?;
+    let val_ds = match &cfg.data.val {
+        Some(v) => {
+            let ds = Arc::new(v.open()?);
+            check_files(&ds)?;
+            Some(ds)
+        }
+        None => None,
+    };
+    let eval_cfg = eval_config(cfg)?;
+    // BatchNorm1d on the camera vectors (and BatchNorm in general) needs more than one value
+    // per channel in training, as in PyTorch.
+    let n = train_ds.len();
+    let bs = cfg.train.batch_size;
+    if bs < 2 || (!cfg.train.drop_last && n % bs == 1) {
+        return Err(DataError::invalid(
+            &cfg.path,
+            format!(
+                "`train.batch_size` = {bs}{}: training batches need at least 2 samples (the \
+                 detector's BatchNorm layers normalise over the batch)",
+                if bs >= 2 {
+                    format!(" with drop_last = false leaves a last batch of 1 of {n} samples")
+                } else {
+                    String::new()
+                }
+            ),
+        )
+        .into());
+    }
+    let mut opts = cfg.train.clone();
+    if run.max_steps.is_some() {
+        opts.max_steps = run.max_steps;
+    }
+    let (varmap, det) = build(&cfg.model, opts.seed)?;
+    if let (Some(init), false) = (&run.init_from, run.resume) {
+        let dir = crate::checkpoint::resolve(init)?;
+        let st = crate::checkpoint::read_state(&dir)?;
+        crate::checkpoint::check_config_ignoring(
+            &dir,
+            &st,
+            &cfg.model_json(),
+            &crate::config::NOT_IN_WEIGHTS,
+        )?;
+        crate::checkpoint::load_model(&dir, &varmap)?;
+        tracing::info!("initialised from {}", dir.display());
+    }
+    let trainee = DetectorTrainee::new(det, opts.seed);
+    let loader = Arc::new(SampleLoader::new(
+        Arc::clone(&train_ds),
+        cfg.augmentation,
+        cfg.model.clone(),
+    ));
+    let spec = RunSpec {
+        out_dir: run.out_dir.clone(),
+        resume: run.resume,
+        model_config: cfg.model_json(),
+        train_config: cfg.raw.clone(),
+        progress: run.progress,
+        deadline: run.deadline,
+        ignore_keys: crate::config::NOT_IN_WEIGHTS.to_vec(),
+    };
+    let val_limit = cfg.data.val_limit;
+    let batch = opts.batch_size;
+    let validate = |m: &DetectorTrainee, epoch: usize, step: u64| {
+        let Some(ds) = &val_ds else { return Ok(None) };
+        let det = m.detector();
+        let p = DetectorPredictor::new(&det, ds, eval_cfg.protocol, batch);
+        let opts = InferOptions {
+            limit: val_limit,
+            progress: false,
+            ..Default::default()
+        };
+        let out = run_inference(ds, &p, &opts)?;
+        let r = evaluate(&out.frames, &eval_cfg)?;
+        let mut v = headline_json(&r);
+        tracing::info!(
+            "validation after epoch {} (step {step}): {}",
+            epoch + 1,
+            v["ap"]
+        );
+        v["frames_per_s"] = json!(out.frames_per_s());
+        Ok(Some(v))
+    };
+    train(&trainee, &varmap, loader, &opts, &spec, validate)
+}
+
+/// What [`eval_checkpoint`] produced.
+pub struct EvalOutcome {
+    pub result: EvalResult,
+    /// GT and predictions per frame (what was evaluated).
+    pub frames: Vec<cobev_eval::FrameLabels>,
+    pub pred_dir: PathBuf,
+    pub report_json: PathBuf,
+    pub report_txt: PathBuf,
+    pub frames_per_s: f64,
+}
+
+/// Options of [`eval_checkpoint`].
+#[derive(Debug, Clone, Default)]
+pub struct EvalRun {
+    pub split: String,
+    pub out_dir: PathBuf,
+    pub range: Option<RangeBand>,
+    pub limit: Option<usize>,
+    pub batch_size: Option<usize>,
+    pub progress: bool,
+}
+
+/// `cobev eval --checkpoint`: inference over a split, KITTI predictions under
+/// `<out>/pred`, the benchmark's evaluation, `eval.json` / `eval.txt` under `<out>`.
+pub fn eval_checkpoint(cfg: &TrainConfig, ckpt: &Path, run: &EvalRun) -> Result<EvalOutcome> {
+    configure_threads(cfg.threads);
+    let (_vm, det, _) = from_checkpoint(ckpt, &cfg.model)?;
+    let ds = open_split(cfg, &run.split)?;
+    check_files(&ds)?;
+    let eval_cfg = eval_config(cfg)?;
+    let pred_dir = run.out_dir.join("pred");
+    let p = DetectorPredictor::new(
+        &det,
+        &ds,
+        eval_cfg.protocol,
+        run.batch_size.unwrap_or(cfg.train.batch_size),
+    );
+    let opts = InferOptions {
+        pred_dir: Some(pred_dir.clone()),
+        limit: run.limit,
+        progress: run.progress,
+        ..Default::default()
+    };
+    let out = run_inference(&ds, &p, &opts)?;
+    let result = match &run.range {
+        Some(b) => evaluate_in_range(&out.frames, &eval_cfg, b)?,
+        None => evaluate(&out.frames, &eval_cfg)?,
+    };
+    let (report_json, report_txt) = write_report(&result, &run.out_dir)?;
+    let frames_per_s = out.frames_per_s();
+    Ok(EvalOutcome {
+        result,
+        frames: out.frames,
+        pred_dir,
+        report_json,
+        report_txt,
+        frames_per_s,
+    })
+}
+
+/// `cobev perturb`: the robustness table of a checkpoint on a split; `robustness.json` and
+/// `robustness.txt` under `out_dir`.
+pub fn perturb_checkpoint(
+    cfg: &TrainConfig,
+    ckpt: &Path,
+    split: &str,
+    opts: &SweepOptions,
+    out_dir: &Path,
+) -> Result<SweepResult> {
+    configure_threads(cfg.threads);
+    let (_vm, det, _) = from_checkpoint(ckpt, &cfg.model)?;
+    let ds = open_split(cfg, split)?;
+    check_files(&ds)?;
+    let eval_cfg = eval_config(cfg)?;
+    let p = DetectorPredictor::new(&det, &ds, eval_cfg.protocol, cfg.train.batch_size);
+    let r = sweep(&ds, &p, &eval_cfg, opts)?;
+    let text = serde_json::to_string_pretty(&r).expect("json serialises");
+    cobev_data::error::write_atomic(out_dir.join("robustness.json"), text.as_bytes())?;
+    cobev_data::error::write_atomic(out_dir.join("robustness.txt"), r.table().as_bytes())?;
+    Ok(r)
+}
+
+/// One checkpoint of an analysis: its label in the figure, its weights, its config.
+#[derive(Debug, Clone)]
+pub struct AnalysisInput {
+    pub label: String,
+    pub checkpoint: PathBuf,
+    pub config: TrainConfig,
+}
+
+/// Options of [`analyze_checkpoints`].
+#[derive(Debug, Clone)]
+pub struct AnalyzeRun {
+    pub split: String,
+    pub spec: BinSpec,
+    /// The plotted AP (default: the protocol's headline at moderate difficulty).
+    pub sel: Option<ApSelect>,
+    pub limit: Option<usize>,
+    pub out_dir: PathBuf,
+    /// File stem of the outputs (`range`, `height`).
+    pub stem: String,
+    pub progress: bool,
+}
+
+/// `cobev analyze --checkpoint …`: each checkpoint's predictions on the split, binned,
+/// drawn on one figure; `<stem>.json/.txt/.png` under the output folder. For the height
+/// analysis the first config's training frames give the frequency bars.
+pub fn analyze_checkpoints(
+    inputs: &[AnalysisInput],
+    run: &AnalyzeRun,
+) -> Result<(Vec<AnalysisRun>, PathBuf, PathBuf)> {
+    let (split, spec, sel, limit, progress) = (
+        &run.split,
+        &run.spec,
+        run.sel.as_ref(),
+        run.limit,
+        run.progress,
+    );
+    let first = inputs
+        .first()
+        .ok_or_else(|| PipelineError::invalid("analyze: no checkpoint given"))?;
+    configure_threads(first.config.threads);
+    let mut eval_cfg = eval_config(&first.config)?;
+    // The binned analyses are AP only.
+    eval_cfg.rope3d = None;
+    if let Some(s) = sel {
+        if !eval_cfg.ap_metrics.contains(&s.ap_metric) {
+            eval_cfg.ap_metrics.push(s.ap_metric);
+        }
+    }
+    let heights = match spec.by {
+        cobev_eval::binned::BinBy::Height => {
+            Some(camera_heights(&first.config.data.train.open()?)?)
+        }
+        cobev_eval::binned::BinBy::Range => None,
+    };
+    let mut runs = Vec::new();
+    for inp in inputs {
+        let (_vm, det, _) = from_checkpoint(&inp.checkpoint, &inp.config.model)?;
+        let ds = open_split(&inp.config, split)?;
+        check_files(&ds)?;
+        let p = DetectorPredictor::new(&det, &ds, eval_cfg.protocol, inp.config.train.batch_size);
+        let opts = InferOptions {
+            limit,
+            progress,
+            ..Default::default()
+        };
+        let out = run_inference(&ds, &p, &opts)?;
+        runs.push(analyze_run(
+            &inp.label,
+            &out.frames,
+            &eval_cfg,
+            spec,
+            heights.as_deref(),
+        )?);
+    }
+    let sel = sel
+        .cloned()
+        .unwrap_or_else(|| ApSelect::headline(&eval_cfg));
+    // Several models on one figure: the first class only (the paper plots vehicles).
+    let classes = if inputs.len() > 1 {
+        eval_cfg.classes[..1].to_vec()
+    } else {
+        eval_cfg.classes.clone()
+    };
+    let (j, png) = write_analysis(&runs, &classes, &sel, &run.out_dir, &run.stem)?;
+    Ok((runs, j, png))
+}
