@@ -7,7 +7,11 @@ use clap::{Parser, Subcommand};
 mod cmd;
 
 #[derive(Parser)]
-#[command(name = "cobev", version, about = "CoBEV roadside monocular 3D detection toolkit")]
+#[command(
+    name = "cobev",
+    version,
+    about = "CoBEV roadside monocular 3D detection toolkit"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
