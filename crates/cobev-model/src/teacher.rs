@@ -22,9 +22,11 @@ use candle_nn::VarBuilder;
 use cobev_data::pcd::Point;
 use serde::{Deserialize, Serialize};
 
+use crate::batch::Batch;
 use crate::bev_distillation::BevLevels;
 use crate::centerpoint_head::{ConvModule, HeadOutput};
 use crate::config::{in_range, ConfigError, Convention, GridConfig};
+use crate::detector::Detector;
 use crate::lidar_branch::{LidarBranchConfig, LidarEncoder, LidarVoxelizer};
 use crate::nn::CountParams;
 
@@ -39,6 +41,23 @@ pub trait BevDetector {
     fn encode_bev(&self, bev: &Tensor, train: bool) -> Result<(Tensor, HeadOutput)>;
     /// C of [`BevDetector::camera_bev`]'s output.
     fn bev_channels(&self) -> usize;
+}
+
+/// The CoBEV detector split where [`Detector::forward`] splits it: `bev_features` (the
+/// fused, volume-reduced camera map) | BEV encoder → head.
+impl BevDetector for Detector {
+    type Input = Batch;
+    fn camera_bev(&self, input: &Batch, train: bool) -> Result<Tensor> {
+        self.bev_features(input, train)
+    }
+    fn encode_bev(&self, bev: &Tensor, train: bool) -> Result<(Tensor, HeadOutput)> {
+        let high = self.bev_encoder.forward_t(bev, train)?;
+        let head = self.head.forward_t(&high, train)?;
+        Ok((high, head))
+    }
+    fn bev_channels(&self) -> usize {
+        self.config().lifting.context_channels
+    }
 }
 
 /// The student's two BEV levels and head outputs (no LiDAR).
