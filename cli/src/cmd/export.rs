@@ -25,6 +25,10 @@ pub struct Args {
     /// f16 rounding).
     #[arg(long)]
     pub f16: bool,
+    /// Instead of a bundle, write a weights-only checkpoint folder (unfolded; f16 with --f16)
+    /// for `cobev train --init-from` or any `--checkpoint` option.
+    #[arg(long)]
+    pub weights_only: bool,
     /// Bundle folder (written atomically).
     #[arg(long)]
     pub out: PathBuf,
@@ -73,6 +77,17 @@ pub fn camera(
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let cfg = TrainConfig::from_file(&a.config)?;
+    if a.weights_only {
+        // Check the checkpoint against the config first, as for a bundle.
+        cobev_pipeline::model::from_checkpoint(&a.checkpoint, &cfg.model)?;
+        cobev_pipeline::export::export_weights_checkpoint(&a.checkpoint, a.f16, &a.out)?;
+        println!(
+            "weights-only checkpoint {} ({})",
+            a.out.display(),
+            if a.f16 { "f16" } else { "f32" }
+        );
+        return Ok(());
+    }
     let camera = match &a.camera {
         Some(c) => Some(camera(c, a.image_size.as_deref(), Some(&cfg))?),
         None => None,

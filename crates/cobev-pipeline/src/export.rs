@@ -340,6 +340,27 @@ pub fn export(
     Ok(info)
 }
 
+/// Writes a weights-only copy of checkpoint `ckpt` to `out` (a checkpoint folder without
+/// optimizer state, usable with `cobev train --init-from` and every `--checkpoint` option),
+/// with the weights in f16 when `f16` (half the size; BatchNorm statistics included).
+pub fn export_weights_checkpoint(ckpt: &Path, f16: bool, out: &Path) -> Result<()> {
+    let dir = checkpoint::resolve(ckpt)?;
+    let mut state = checkpoint::read_state(&dir)?;
+    let mut tensors = load_tensors(&dir.join(checkpoint::MODEL_FILE))?;
+    if f16 {
+        for t in tensors.values_mut() {
+            *t = t.to_dtype(DType::F16)?;
+        }
+    }
+    state.optimizer = None;
+    checkpoint::write_dir_atomic(out, |tmp| {
+        candle_core::safetensors::save(&tensors, tmp.join(checkpoint::MODEL_FILE))?;
+        let p = tmp.join(checkpoint::STATE_FILE);
+        let text = serde_json::to_string_pretty(&state).expect("json serialises");
+        std::fs::write(&p, text).map_err(|e| cobev_data::DataError::io(&p, e).into())
+    })
+}
+
 /// A loaded bundle, ready to run.
 pub struct Bundle {
     pub dir: PathBuf,
@@ -724,6 +745,33 @@ mod tests {
         assert_eq!(b16.info.dtype, "f16");
         let d16 = head_output_diff(&a, &b16.detector.forward(&batch, false).unwrap()).unwrap();
         assert!(d16.values().cloned().fold(0.0, f64::max) < 0.05, "{d16:?}");
+    }
+
+    #[test]
+    fn weights_only_f16_checkpoint_loads_as_a_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = tiny();
+        let ck = checkpoint_with_stats(dir.path(), &cfg);
+        let out = dir.path().join("w16");
+        export_weights_checkpoint(&ck, true, &out).unwrap();
+        let t = load_tensors(&out.join(checkpoint::MODEL_FILE)).unwrap();
+        assert!(t.values().all(|x| x.dtype() == DType::F16));
+        let (vm, _det, st) = crate::model::from_checkpoint(&out, &cfg).unwrap();
+        assert!(st.optimizer.is_none());
+        let (vm0, _, _) = crate::model::from_checkpoint(&ck, &cfg).unwrap();
+        let (a, b) = (varmap_tensors(&vm), varmap_tensors(&vm0));
+        let k = "backbone.img_backbone.conv1.weight";
+        let d = (a[k].clone() - b[k].clone())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d > 0.0 && d < 1e-2, "{d}");
     }
 
     #[test]
