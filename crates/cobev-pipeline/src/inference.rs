@@ -338,6 +338,56 @@ mod tests {
     }
 
     #[test]
+    fn real_rope3d_frame_ground_truth_and_rope_score() {
+        use cobev_data::rope3d::Rope3dDataset;
+        use cobev_data::sample::{DatasetSpec, Source};
+        let root = cobev_data::shared::shared_path("real/rope3d-demo");
+        let d = Rope3dDataset::open(&root).unwrap();
+        let token = d.tokens()[0].clone();
+        // rope2kitti: car → Car; cyclist, motorcyclist, tricyclist → Cyclist; pedestrian;
+        // trafficcone and unknown_unmovable dropped; the 2D-only motorcyclist dropped.
+        let gt = ground_truth(&Source::Rope3d(d.clone()), &token).unwrap();
+        let count = |k: &str| gt.iter().filter(|o| o.kind == k).count();
+        assert_eq!(
+            (count("Car"), count("Cyclist"), count("Pedestrian")),
+            (15, 5, 2)
+        );
+        assert_eq!(gt.len(), 22);
+        assert!(gt.iter().all(|o| o.truncated == 0.0 && !o.is_2d_only()));
+        assert!(gt.iter().all(|o| o.alpha <= std::f64::consts::PI));
+        // The pipeline on that frame with an exact oracle: the Rope3D protocol's similarity
+        // terms are perfect and the Rope score is computed.
+        let ds = std::sync::Arc::new(
+            DatasetSpec::new(cobev_data::sample::DatasetFormat::Rope3d, &root, "all")
+                .open()
+                .unwrap(),
+        );
+        let opts = InferOptions {
+            progress: false,
+            ..Default::default()
+        };
+        let out = run_inference(&ds, &Oracle::of(Source::Rope3d(d)), &opts).unwrap();
+        assert!(out.frames[0].ground.is_some());
+        let r = evaluate(&out.frames, &EvalConfig::rope3d()).unwrap();
+        let car = r
+            .similarity
+            .iter()
+            .find(|s| s.class == "car" && s.iou_threshold == 0.5)
+            .unwrap();
+        let t = car.all.as_ref().expect("matches");
+        assert!(car.matched_count >= 10, "{}", car.matched_count);
+        for (name, v) in [
+            ("ACS", t.acs),
+            ("AOS", t.aos),
+            ("AAS", t.aas),
+            ("AGD", t.agd),
+        ] {
+            assert!((v - 1.0).abs() < 1e-3, "{name} = {v}");
+        }
+        assert!(!r.rope_scores.is_empty());
+    }
+
+    #[test]
     fn a_missing_image_is_an_error_naming_the_file() {
         let dir = tempfile::tempdir().unwrap();
         write_dair(dir.path(), 4).unwrap();

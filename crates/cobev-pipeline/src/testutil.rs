@@ -102,6 +102,14 @@ impl Oracle {
             calibration_blind,
         }
     }
+
+    /// An exact oracle reading the GT of any dataset layout.
+    pub fn of(source: cobev_data::sample::Source) -> Self {
+        Oracle {
+            source,
+            calibration_blind: false,
+        }
+    }
 }
 
 impl Predictor for Oracle {
