@@ -30,6 +30,10 @@ pub struct Args {
     /// No progress bar (logs only).
     #[arg(long)]
     pub quiet: bool,
+    /// Distil from this teacher (a teacher run's checkpoint folder, or its run folder for the
+    /// latest checkpoint): the config's detector trains as the student (docs/distillation.md).
+    #[arg(long)]
+    pub teacher: Option<PathBuf>,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -41,17 +45,18 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         Some(m) => anyhow::bail!("--minutes {m}: expected a positive number"),
         None => None,
     };
-    let s = train_config(
-        &cfg,
-        &TrainRun {
-            out_dir: a.out.clone(),
-            resume: a.resume,
-            progress: !a.quiet,
-            max_steps: a.max_steps,
-            init_from: a.init_from.clone(),
-            deadline,
-        },
-    )
+    let run = TrainRun {
+        out_dir: a.out.clone(),
+        resume: a.resume,
+        progress: !a.quiet,
+        max_steps: a.max_steps,
+        init_from: a.init_from.clone(),
+        deadline,
+    };
+    let s = match &a.teacher {
+        Some(t) => cobev_pipeline::distill::train_student(&cfg, &run, t),
+        None => train_config(&cfg, &run),
+    }
     .with_context(|| format!("training {}", a.config.display()))?;
     println!(
         "trained to step {} in {:.1} s ({:.2} samples/s)",

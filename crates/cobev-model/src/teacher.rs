@@ -43,6 +43,21 @@ pub trait BevDetector {
     fn bev_channels(&self) -> usize;
 }
 
+/// A borrowed detector is one too (a teacher can be assembled around `&Detector`, e.g. from a
+/// lock guard, without moving the detector).
+impl<T: BevDetector + ?Sized> BevDetector for &T {
+    type Input = T::Input;
+    fn camera_bev(&self, input: &Self::Input, train: bool) -> Result<Tensor> {
+        (**self).camera_bev(input, train)
+    }
+    fn encode_bev(&self, bev: &Tensor, train: bool) -> Result<(Tensor, HeadOutput)> {
+        (**self).encode_bev(bev, train)
+    }
+    fn bev_channels(&self) -> usize {
+        (**self).bev_channels()
+    }
+}
+
 /// The CoBEV detector split where [`Detector::forward`] splits it: `bev_features` (the
 /// fused, volume-reduced camera map) | BEV encoder → head.
 impl BevDetector for Detector {

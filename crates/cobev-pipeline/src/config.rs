@@ -31,7 +31,9 @@ use std::path::{Path, PathBuf};
 use cobev_data::augment::{AugmentConfig, IdaAugConfig};
 use cobev_data::sample::DatasetSpec;
 use cobev_data::DataError;
+use cobev_model::bev_distillation::DistillConfig;
 use cobev_model::config::DetectorConfig;
+use cobev_model::teacher::TeacherConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{PipelineError, Result};
@@ -67,6 +69,14 @@ pub struct TrainConfigFile {
     /// Worker threads for candle and the loaders (default: every core).
     #[serde(default)]
     pub threads: Option<usize>,
+    /// Train the LiDAR + camera distillation teacher (docs/distillation.md) instead of the
+    /// detector: its LiDAR branch and fuser.
+    #[serde(default)]
+    pub teacher: Option<TeacherConfig>,
+    /// Distillation loss settings of a student run (`cobev train --teacher CKPT`); absent: the
+    /// paper's defaults.
+    #[serde(default)]
+    pub distill: Option<DistillConfig>,
 }
 
 /// A loaded, validated config with its paths resolved.
@@ -80,6 +90,10 @@ pub struct TrainConfig {
     pub train: TrainOptions,
     pub eval: EvalSpec,
     pub threads: Option<usize>,
+    /// The teacher's LiDAR branch and fuser (a teacher run).
+    pub teacher: Option<TeacherConfig>,
+    /// The distillation losses (a student run with `--teacher`).
+    pub distill: Option<DistillConfig>,
     /// The whole file as JSON (stored in checkpoints).
     pub raw: serde_json::Value,
 }
@@ -176,6 +190,14 @@ impl TrainConfig {
                 ));
             }
         }
+        if let Some(t) = &file.teacher {
+            t.validate()
+                .map_err(|e| invalid(path, format!("{}", e.within("teacher"))))?;
+        }
+        if let Some(d) = &file.distill {
+            d.validate()
+                .map_err(|e| invalid(path, format!("{}", e.within("distill"))))?;
+        }
         let mut eval = file.eval;
         if let Some(f) = &eval.config_file {
             eval.config_file = Some(resolve(&base, f));
@@ -191,6 +213,8 @@ impl TrainConfig {
             train: file.train,
             eval,
             threads: file.threads,
+            teacher: file.teacher,
+            distill: file.distill,
             raw,
         })
     }

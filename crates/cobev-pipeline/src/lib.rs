@@ -15,6 +15,8 @@
 //! * [`robustness`]: the paper's calibration-perturbation sweep.
 //! * [`bn_fold`]: folding eval-mode BatchNorm into the preceding convolution (export).
 //! * [`config`]: the training config file (model, data, augmentation, optimisation, eval).
+//! * [`distill`]: BEV feature distillation — the LiDAR + camera teacher's training, and a
+//!   student's training against a frozen teacher (docs/distillation.md).
 //! * [`model`]: the detector's seeded construction, checkpoint loading, training, loading and
 //!   inference adapters.
 //! * [`run`]: one entry point per `cobev` subcommand.
@@ -27,6 +29,7 @@ pub mod bn_fold;
 pub mod checkpoint;
 pub mod clip;
 pub mod config;
+pub mod distill;
 pub mod error;
 pub mod evaluation;
 pub mod export;

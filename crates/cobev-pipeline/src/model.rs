@@ -45,8 +45,29 @@ pub fn from_checkpoint(
     let model_json = serde_json::to_value(cfg).expect("configs serialise");
     checkpoint::check_config_ignoring(&dir, &state, &model_json, &NOT_IN_WEIGHTS)?;
     let (vm, det) = build(cfg, state.seed)?;
-    checkpoint::load_model(&dir, &vm)?;
+    // A distilled student's checkpoint also holds its training-only distill adapter.
+    crate::distill::load_detector_weights(&dir, &vm)?;
     Ok((vm, det, state))
+}
+
+/// The logged parts of a detection loss: `heatmap` and `bbox`, each summed over the tasks
+/// (detached).
+pub fn loss_parts(
+    l: &cobev_model::losses::DetectionLoss,
+) -> Result<std::collections::BTreeMap<String, candle_core::Tensor>> {
+    let mut heat = Vec::new();
+    let mut bbox = Vec::new();
+    for t in &l.tasks {
+        heat.push(t.heatmap.clone());
+        bbox.push(t.bbox.clone());
+    }
+    let sum = |v: Vec<candle_core::Tensor>| -> Result<candle_core::Tensor> {
+        Ok(candle_core::Tensor::stack(&v, 0)?.sum_all()?.detach())
+    };
+    let mut parts = std::collections::BTreeMap::new();
+    parts.insert("heatmap".to_string(), sum(heat)?);
+    parts.insert("bbox".to_string(), sum(bbox)?);
+    Ok(parts)
 }
 
 /// The training side of the detector. Dropout masks are keyed by (seed, step), so a resumed run
@@ -85,21 +106,9 @@ impl TrainModel for DetectorTrainee {
     fn losses(&self, batch: &Batch) -> Result<Losses> {
         let det = self.detector();
         let l = det.forward_train(batch)?;
-        let mut heat = Vec::new();
-        let mut bbox = Vec::new();
-        for t in &l.tasks {
-            heat.push(t.heatmap.clone());
-            bbox.push(t.bbox.clone());
-        }
-        let sum = |v: Vec<candle_core::Tensor>| -> Result<candle_core::Tensor> {
-            Ok(candle_core::Tensor::stack(&v, 0)?.sum_all()?.detach())
-        };
-        let mut parts = std::collections::BTreeMap::new();
-        parts.insert("heatmap".to_string(), sum(heat)?);
-        parts.insert("bbox".to_string(), sum(bbox)?);
         Ok(Losses {
+            parts: loss_parts(&l)?,
             total: l.total,
-            parts,
         })
     }
 

@@ -193,6 +193,10 @@ pub struct TrainRun {
 
 /// `cobev train`: trains the detector of `cfg` (see the `train` module for the loop).
 pub fn train_config(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
+    if cfg.teacher.is_some() {
+        // A distillation teacher (LiDAR branch + fuser around the detector).
+        return crate::distill::train_teacher(cfg, run);
+    }
     configure_threads(cfg.threads);
     let train_ds = Arc::new(cfg.data.train.open()?);
     check_files(&train_ds)?;
@@ -205,25 +209,7 @@ pub fn train_config(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
         None => None,
     };
     let eval_cfg = eval_config(cfg)?;
-    // BatchNorm1d on the camera vectors (and BatchNorm in general) needs more than one value
-    // per channel in training, as in PyTorch.
-    let n = train_ds.len();
-    let bs = cfg.train.batch_size;
-    if bs < 2 || (!cfg.train.drop_last && n % bs == 1) {
-        return Err(DataError::invalid(
-            &cfg.path,
-            format!(
-                "`train.batch_size` = {bs}{}: training batches need at least 2 samples (the \
-                 detector's BatchNorm layers normalise over the batch)",
-                if bs >= 2 {
-                    format!(" with drop_last = false leaves a last batch of 1 of {n} samples")
-                } else {
-                    String::new()
-                }
-            ),
-        )
-        .into());
-    }
+    check_batch_size(cfg, train_ds.len())?;
     let mut opts = cfg.train.clone();
     if run.max_steps.is_some() {
         opts.max_steps = run.max_steps;
@@ -260,25 +246,60 @@ pub fn train_config(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
     let batch = opts.batch_size;
     let validate = |m: &DetectorTrainee, epoch: usize, step: u64| {
         let Some(ds) = &val_ds else { return Ok(None) };
-        let det = m.detector();
-        let p = DetectorPredictor::new(&det, ds, eval_cfg.protocol, batch);
-        let opts = InferOptions {
-            limit: val_limit,
-            progress: false,
-            ..Default::default()
-        };
-        let out = run_inference(ds, &p, &opts)?;
-        let r = evaluate(&out.frames, &eval_cfg)?;
-        let mut v = headline_json(&r);
-        tracing::info!(
-            "validation after epoch {} (step {step}): {}",
-            epoch + 1,
-            v["ap"]
-        );
-        v["frames_per_s"] = json!(out.frames_per_s());
-        Ok(Some(v))
+        validate_detector(&m.detector(), ds, &eval_cfg, batch, val_limit, epoch, step)
     };
     train(&trainee, &varmap, loader, &opts, &spec, validate)
+}
+
+/// BatchNorm1d on the camera vectors (and BatchNorm in general) needs more than one value per
+/// channel in training, as in PyTorch: every training batch must hold at least 2 samples.
+pub fn check_batch_size(cfg: &TrainConfig, n: usize) -> Result<()> {
+    let bs = cfg.train.batch_size;
+    if bs < 2 || (!cfg.train.drop_last && n % bs == 1) {
+        return Err(DataError::invalid(
+            &cfg.path,
+            format!(
+                "`train.batch_size` = {bs}{}: training batches need at least 2 samples (the \
+                 detector's BatchNorm layers normalise over the batch)",
+                if bs >= 2 {
+                    format!(" with drop_last = false leaves a last batch of 1 of {n} samples")
+                } else {
+                    String::new()
+                }
+            ),
+        )
+        .into());
+    }
+    Ok(())
+}
+
+/// Periodic validation of a detector during training: inference on (the first `limit` frames
+/// of) `ds`, the benchmark's evaluation, the headline numbers for the metrics log.
+pub fn validate_detector(
+    det: &cobev_model::detector::Detector,
+    ds: &Arc<Dataset>,
+    eval_cfg: &EvalConfig,
+    batch: usize,
+    limit: Option<usize>,
+    epoch: usize,
+    step: u64,
+) -> Result<Option<serde_json::Value>> {
+    let p = DetectorPredictor::new(det, ds, eval_cfg.protocol, batch);
+    let opts = InferOptions {
+        limit,
+        progress: false,
+        ..Default::default()
+    };
+    let out = run_inference(ds, &p, &opts)?;
+    let r = evaluate(&out.frames, eval_cfg)?;
+    let mut v = headline_json(&r);
+    tracing::info!(
+        "validation after epoch {} (step {step}): {}",
+        epoch + 1,
+        v["ap"]
+    );
+    v["frames_per_s"] = json!(out.frames_per_s());
+    Ok(Some(v))
 }
 
 /// What [`eval_checkpoint`] produced.
