@@ -203,7 +203,24 @@ fn teacher_trains_student_distils_export_has_only_the_student() {
         "--teacher",
         s(&tck),
     ]);
-    assert_eq!(records(&sruns).len(), 4);
+    let resumed = records(&sruns);
+    assert_eq!(resumed.len(), 4);
+    // … exactly: an uninterrupted 4-step distillation logs the same losses bit for bit (the
+    // adapter and its optimizer moments are in the checkpoint, the teacher is deterministic).
+    let straight = root.join("student-straight");
+    ok(&[
+        "train",
+        "--config",
+        s(&scfg),
+        "--out",
+        s(&straight),
+        "--max-steps",
+        "4",
+        "--quiet",
+        "--teacher",
+        s(&tck),
+    ]);
+    assert_eq!(records(&straight), resumed);
 
     // The distilled student is a plain detector for evaluation and export.
     ok(&[

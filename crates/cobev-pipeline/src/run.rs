@@ -197,6 +197,12 @@ pub fn train_config(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
         // A distillation teacher (LiDAR branch + fuser around the detector).
         return crate::distill::train_teacher(cfg, run);
     }
+    if cfg.distill.is_some() {
+        tracing::warn!(
+            "{}: the `distill` section is used only with --teacher; training without distillation",
+            cfg.path.display()
+        );
+    }
     configure_threads(cfg.threads);
     let train_ds = Arc::new(cfg.data.train.open()?);
     check_files(&train_ds)?;
