@@ -144,6 +144,25 @@ fn teacher_trains_student_distils_export_has_only_the_student() {
     assert!(json(&tck.join("state.json"))["model_config"]["teacher"]["lidar"].is_object());
     let trec = records(&truns);
     assert_eq!(trec.len(), 3);
+    // The teacher evaluates like a detector, reading the frames' LiDAR too.
+    let teval = root.join("teacher-eval");
+    ok(&[
+        "eval",
+        "--config",
+        s(&tcfg),
+        "--checkpoint",
+        s(&tck),
+        "--split",
+        "val",
+        "--out",
+        s(&teval),
+    ]);
+    assert!(
+        json(&teval.join("eval.json"))["num_frames"]
+            .as_u64()
+            .unwrap()
+            > 0
+    );
 
     // Student: distils from the teacher's run folder (its latest checkpoint).
     let sruns = root.join("student");

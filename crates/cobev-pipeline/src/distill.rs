@@ -25,7 +25,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use cobev_data::kitti::KittiObject;
 use cobev_data::pcd::Point;
-use cobev_data::sample::{Dataset, DatasetSpec, Sample, Source};
+use cobev_data::sample::{Dataset, DatasetSpec, Sample, SampleOptions, Source};
 use cobev_data::DataError;
 use cobev_model::batch::{Batch, SampleAugmentation};
 use cobev_model::bev_distillation::{
@@ -50,7 +50,7 @@ use crate::init::seeded_var_builder;
 use crate::model::{build, loss_parts, DetectorPredictor, DetectorTrainee, SampleLoader};
 use crate::run::{
     check_batch_size, check_files, configure_threads, eval_config, headline_json,
-    validate_detector, TrainRun,
+    validate_detector, EvalOutcome, EvalRun, TrainRun,
 };
 use crate::train::{train, BatchLoader, Losses, RunSpec, RunSummary, TrainModel};
 
@@ -245,13 +245,22 @@ impl BatchLoader for LidarLoader {
     }
 }
 
-/// The training split with LiDAR loading on; every frame's point-cloud file must exist.
+/// A split with LiDAR loading on; its image, calibration and label files and every frame's
+/// point-cloud file must exist.
 pub fn open_lidar_split(spec: &DatasetSpec) -> Result<Arc<Dataset>> {
-    let ds = DatasetSpec {
-        load_points: true,
-        ..spec.clone()
-    }
-    .open()?;
+    with_points(&spec.open()?)
+}
+
+/// `ds` with LiDAR loading on, after checking its files (point clouds included).
+pub fn with_points(ds: &Dataset) -> Result<Arc<Dataset>> {
+    let ds = Dataset::new(
+        ds.source().clone(),
+        ds.ids().to_vec(),
+        SampleOptions {
+            load_points: true,
+            ..ds.options().clone()
+        },
+    );
     check_files(&ds)?;
     let mut missing = Vec::new();
     for id in ds.ids() {
@@ -459,6 +468,59 @@ pub fn train_teacher(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
         Ok(Some(v))
     };
     train(&trainee, &varmap, loader, &opts, &spec, validate)
+}
+
+/// `cobev eval --config teacher.json --checkpoint CKPT`: the teacher on a split (with the
+/// frames' LiDAR), written and evaluated like a detector's predictions.
+pub fn eval_teacher_checkpoint(
+    cfg: &TrainConfig,
+    ckpt: &Path,
+    run: &EvalRun,
+) -> Result<EvalOutcome> {
+    let tcfg = cfg.teacher.clone().ok_or_else(|| {
+        PipelineError::invalid(format!("{}: no `teacher` section", cfg.path.display()))
+    })?;
+    configure_threads(cfg.threads);
+    let frozen = load_teacher(ckpt)?;
+    checkpoint::check_config_ignoring(
+        &frozen.checkpoint,
+        &frozen.state,
+        &teacher_model_json(&cfg.model, &tcfg),
+        &crate::config::NOT_IN_WEIGHTS,
+    )?;
+    let ds = with_points(&*crate::run::open_split(cfg, &run.split)?)?;
+    let eval_cfg = eval_config(cfg)?;
+    let pred_dir = run.out_dir.join("pred");
+    let p = TeacherPredictor {
+        teacher: &frozen.teacher,
+        base: DetectorPredictor::new(
+            &frozen.teacher.detector,
+            &ds,
+            eval_cfg.protocol,
+            run.batch_size.unwrap_or(cfg.train.batch_size),
+        ),
+    };
+    let opts = InferOptions {
+        pred_dir: Some(pred_dir.clone()),
+        limit: run.limit,
+        progress: run.progress,
+        ..Default::default()
+    };
+    let out = run_inference(&ds, &p, &opts)?;
+    let result = match &run.range {
+        Some(b) => crate::evaluation::evaluate_in_range(&out.frames, &eval_cfg, b)?,
+        None => crate::evaluation::evaluate(&out.frames, &eval_cfg)?,
+    };
+    let (report_json, report_txt) = crate::evaluation::write_report(&result, &run.out_dir)?;
+    let frames_per_s = out.frames_per_s();
+    Ok(EvalOutcome {
+        result,
+        frames: out.frames,
+        pred_dir,
+        report_json,
+        report_txt,
+        frames_per_s,
+    })
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -333,6 +333,10 @@ pub struct EvalRun {
 /// `cobev eval --checkpoint`: inference over a split, KITTI predictions under
 /// `<out>/pred`, the benchmark's evaluation, `eval.json` / `eval.txt` under `<out>`.
 pub fn eval_checkpoint(cfg: &TrainConfig, ckpt: &Path, run: &EvalRun) -> Result<EvalOutcome> {
+    if cfg.teacher.is_some() {
+        // A distillation teacher's checkpoint (it also reads the frames' LiDAR).
+        return crate::distill::eval_teacher_checkpoint(cfg, ckpt, run);
+    }
     configure_threads(cfg.threads);
     let (_vm, det, _) = from_checkpoint(ckpt, &cfg.model)?;
     let ds = open_split(cfg, &run.split)?;
