@@ -288,6 +288,22 @@ mod tests {
     const DATA: &str = r#""data": {"train": {"format": "dair", "root": "ds", "split": "train",
         "split_file": "ds/split.json"}}"#;
 
+    /// The shipped training configs (`configs/train/*.json`) stay loadable as the config
+    /// schema changes; a detector-only config put there by mistake is caught too.
+    #[test]
+    fn every_shipped_training_config_loads() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/train");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "json") {
+                TrainConfig::from_file(&p).unwrap_or_else(|e| panic!("{e}"));
+                n += 1;
+            }
+        }
+        assert!(n >= 4, "{n} training configs in {}", dir.display());
+    }
+
     #[test]
     fn loads_with_model_file_and_resolves_paths() {
         let dir = tempfile::tempdir().unwrap();
