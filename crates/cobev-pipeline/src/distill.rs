@@ -490,7 +490,6 @@ pub fn eval_teacher_checkpoint(
     )?;
     let ds = with_points(&*crate::run::open_split(cfg, &run.split)?)?;
     let eval_cfg = eval_config(cfg)?;
-    let pred_dir = run.out_dir.join("pred");
     let p = TeacherPredictor {
         teacher: &frozen.teacher,
         base: DetectorPredictor::new(
@@ -500,27 +499,7 @@ pub fn eval_teacher_checkpoint(
             run.batch_size.unwrap_or(cfg.train.batch_size),
         ),
     };
-    let opts = InferOptions {
-        pred_dir: Some(pred_dir.clone()),
-        limit: run.limit,
-        progress: run.progress,
-        ..Default::default()
-    };
-    let out = run_inference(&ds, &p, &opts)?;
-    let result = match &run.range {
-        Some(b) => crate::evaluation::evaluate_in_range(&out.frames, &eval_cfg, b)?,
-        None => crate::evaluation::evaluate(&out.frames, &eval_cfg)?,
-    };
-    let (report_json, report_txt) = crate::evaluation::write_report(&result, &run.out_dir)?;
-    let frames_per_s = out.frames_per_s();
-    Ok(EvalOutcome {
-        result,
-        frames: out.frames,
-        pred_dir,
-        report_json,
-        report_txt,
-        frames_per_s,
-    })
+    crate::run::evaluate_split(&ds, &p, &eval_cfg, run)
 }
 
 // ---------------------------------------------------------------------------------------------

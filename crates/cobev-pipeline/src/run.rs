@@ -342,23 +342,35 @@ pub fn eval_checkpoint(cfg: &TrainConfig, ckpt: &Path, run: &EvalRun) -> Result<
     let ds = open_split(cfg, &run.split)?;
     check_files(&ds)?;
     let eval_cfg = eval_config(cfg)?;
-    let pred_dir = run.out_dir.join("pred");
     let p = DetectorPredictor::new(
         &det,
         &ds,
         eval_cfg.protocol,
         run.batch_size.unwrap_or(cfg.train.batch_size),
     );
+    evaluate_split(&ds, &p, &eval_cfg, run)
+}
+
+/// The part of `cobev eval --checkpoint` after the model is loaded, for any predictor (the
+/// detector, a distillation teacher): KITTI predictions under `<out>/pred`, the protocol's
+/// evaluation (in the run's range band), `eval.json` / `eval.txt` under `<out>`.
+pub(crate) fn evaluate_split<P: crate::inference::Predictor>(
+    ds: &Arc<Dataset>,
+    predictor: &P,
+    eval_cfg: &EvalConfig,
+    run: &EvalRun,
+) -> Result<EvalOutcome> {
+    let pred_dir = run.out_dir.join("pred");
     let opts = InferOptions {
         pred_dir: Some(pred_dir.clone()),
         limit: run.limit,
         progress: run.progress,
         ..Default::default()
     };
-    let out = run_inference(&ds, &p, &opts)?;
+    let out = run_inference(ds, predictor, &opts)?;
     let result = match &run.range {
-        Some(b) => evaluate_in_range(&out.frames, &eval_cfg, b)?,
-        None => evaluate(&out.frames, &eval_cfg)?,
+        Some(b) => evaluate_in_range(&out.frames, eval_cfg, b)?,
+        None => evaluate(&out.frames, eval_cfg)?,
     };
     let (report_json, report_txt) = write_report(&result, &run.out_dir)?;
     let frames_per_s = out.frames_per_s();
