@@ -1,31 +1,9 @@
 //! `cobev eval` and `cobev analyze` through the real binary, on the reference fixtures.
 
-use std::path::Path;
-use std::process::{Command, Output};
-
 use cobev_data::shared::shared_path;
 
-fn run(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_cobev"))
-        .args(args)
-        .output()
-        .expect("run cobev")
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = run(args);
-    let text = String::from_utf8_lossy(&out.stdout).to_string();
-    assert!(
-        out.status.success(),
-        "cobev {args:?} failed:\n{text}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    text
-}
-
-fn json(p: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
-}
+mod common;
+use common::*;
 
 #[test]
 fn eval_prints_the_reference_table_and_writes_json() {

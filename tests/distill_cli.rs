@@ -7,45 +7,9 @@
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
-fn cobev() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_cobev"));
-    c.env("RUST_LOG", "warn");
-    c
-}
-
-fn run(args: &[&str]) -> Output {
-    cobev().args(args).output().expect("run cobev")
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = run(args);
-    let text = String::from_utf8_lossy(&out.stdout).to_string();
-    assert!(
-        out.status.success(),
-        "cobev {args:?} failed:\n{text}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    text
-}
-
-fn fails(args: &[&str]) -> String {
-    let out = run(args);
-    let err = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(!out.status.success(), "cobev {args:?} should fail");
-    assert!(!err.contains("panicked"), "cobev {args:?} panicked:\n{err}");
-    err
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
-
-fn json(p: &Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
-}
+mod common;
+use common::*;
 
 fn tensor_names(p: &Path) -> BTreeSet<String> {
     candle_core::safetensors::load(p, &candle_core::Device::Cpu)
@@ -63,10 +27,6 @@ fn records(run: &Path) -> Vec<(u64, serde_json::Value)> {
         .filter(|v| v["kind"] == "train")
         .map(|v| (v["step"].as_u64().unwrap(), v["losses"].clone()))
         .collect()
-}
-
-fn checkpoint(run: &Path, step: u64) -> PathBuf {
-    run.join("checkpoints").join(format!("step-{step:08}"))
 }
 
 #[test]

@@ -4,47 +4,10 @@
 //! is asserted here (see scripts/learning_benchmark.sh).
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
-fn cobev() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_cobev"));
-    c.env("RUST_LOG", "warn");
-    c
-}
-
-fn run(args: &[&str]) -> Output {
-    cobev().args(args).output().expect("run cobev")
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = run(args);
-    let text = String::from_utf8_lossy(&out.stdout).to_string();
-    assert!(
-        out.status.success(),
-        "cobev {args:?} failed:\n{text}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    text
-}
-
-/// Runs a command that must fail cleanly; returns its stderr.
-fn fails(args: &[&str]) -> String {
-    let out = run(args);
-    let err = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(!out.status.success(), "cobev {args:?} should fail");
-    assert!(!err.contains("panicked"), "cobev {args:?} panicked:\n{err}");
-    err
-}
-
-fn json(p: &Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+mod common;
+use common::*;
 
 /// (step, loss) of every training record of a run.
 fn trace(run: &Path) -> Vec<(u64, f64)> {
@@ -116,10 +79,6 @@ fn setup() -> Setup {
         data,
         config,
     }
-}
-
-fn checkpoint(run: &Path, step: u64) -> PathBuf {
-    run.join("checkpoints").join(format!("step-{step:08}"))
 }
 
 #[test]
