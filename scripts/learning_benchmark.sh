@@ -1,8 +1,13 @@
 #!/usr/bin/env bash
-# Learning benchmark (not a CI test): train the tiny config on the default synthetic set and
-# evaluate it on the set's val split with the DAIR-V2X-I protocol. Prints the training wall
-# time and the val AP3D|R40 (Car moderate, loose IoU 0.5 = the paper's metric) and writes
-# everything under $OUT. The figures of docs/performance.md come from this script.
+# Learning benchmark (not a CI test; figures in docs/performance.md "Training"): generate a
+# synthetic set, train the tiny config on its train split and evaluate the last checkpoint on
+# its val (homologous) and heterologous splits with the DAIR-V2X-I protocol. Prints the
+# training wall time and AP3D|R40 per class (loose IoU 0.5/0.25/0.25 = the paper's metric) and
+# writes everything under $OUT, with $OUT/summary.md.
+#
+# The default is the benchmark set: 9 intersections x 60 frames (270 train frames) and
+# configs/train/tiny_synth_large.json (30 epochs, ~2000 steps). The demo's 6 x 15 set
+# (48 train frames) is learned by heart instead: SYNTH_ARGS="" CONFIG=configs/train/tiny_synth.json.
 #
 #   scripts/learning_benchmark.sh                  # 2 threads, out = runs/learning-benchmark
 #   THREADS=16 OUT=/tmp/lb scripts/learning_benchmark.sh
@@ -10,6 +15,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT="${OUT:-runs/learning-benchmark}"
 THREADS="${THREADS:-2}"
+CONFIG="${CONFIG:-configs/train/tiny_synth_large.json}"
+SYNTH_ARGS="${SYNTH_ARGS---intersections 9 --frames-per-intersection 60}"
+SEED="${SEED:-0}"
 export RAYON_NUM_THREADS="$THREADS"
 export RUST_LOG="${RUST_LOG:-info}"
 
@@ -18,27 +26,41 @@ COBEV=target/release/cobev
 
 rm -rf "$OUT"
 mkdir -p "$OUT"
-# configs/train/tiny_synth.json reads data/synth relative to itself; use a private copy of the
-# config pointed at this run's data instead.
-"$COBEV" synth --out "$OUT/data"
-sed -e "s#\"../tiny.json\"#\"$PWD/configs/tiny.json\"#" \
-    -e "s#\"../../data/synth#\"$PWD/$OUT/data#g" \
-    configs/train/tiny_synth.json > "$OUT/train.json"
+# shellcheck disable=SC2086 # SYNTH_ARGS is a list of flags
+"$COBEV" synth --out "$OUT/data" --seed "$SEED" $SYNTH_ARGS > "$OUT/synth.txt"
+# A private copy of the config pointed at this run's data (the model file made absolute).
+python3 - "$CONFIG" "$OUT/train.json" "$OUT/data" "$SEED" <<'PY'
+import json, os, sys
+src, dst, data, seed = sys.argv[1:]
+c = json.load(open(src))
+if isinstance(c["model"], str):
+    c["model"] = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(src)), c["model"]))
+for s in c["data"].values():
+    if isinstance(s, dict):
+        s["root"] = os.path.abspath(data)
+        s["split_file"] = os.path.join(os.path.abspath(data), "single-infrastructure-split-data.json")
+c["train"]["seed"] = int(seed)
+json.dump(c, open(dst, "w"), indent=2)
+PY
 
 start=$(date +%s)
 "$COBEV" train --config "$OUT/train.json" --out "$OUT/train" --quiet
 end=$(date +%s)
 ckpt=$(ls -d "$OUT"/train/checkpoints/step-* | sort | tail -1)
+for split in train val heterologous; do
+    "$COBEV" eval --checkpoint "$ckpt" --config "$OUT/train.json" --split "$split" \
+        --out "$OUT/eval-$split" > "$OUT/eval-$split.txt"
+done
 
-"$COBEV" eval --checkpoint "$ckpt" --config "$OUT/train.json" --split val --out "$OUT/eval" \
-    > "$OUT/eval-table.txt"
-python3 - "$OUT/eval/eval.json" "$((end - start))" "$THREADS" <<'EOF'
+python3 - "$OUT" "$((end - start))" "$THREADS" "$ckpt" "$CONFIG" <<'PY' | tee "$OUT/summary.md"
 import json, sys
-r = json.load(open(sys.argv[1]))
-h = r["headline"]
-ap = h["ap"]
-print(f"training wall time: {sys.argv[2]} s on {sys.argv[3]} threads")
-print(f"val frames: {r['num_frames']}, headline {h['setting']} {h['metric']} AP|{h['ap_metric']}")
-for c, v in ap.items():
-    print(f"  {c:<11} easy {v['easy']:6.2f}  moderate {v['moderate']:6.2f}  hard {v['hard']:6.2f}")
-EOF
+out, wall, threads, ckpt, config = sys.argv[1:]
+steps = ckpt.rsplit("-", 1)[1].lstrip("0")
+print(f"{config}, {steps} steps, training wall time {wall} s on {threads} threads\n")
+for split in ["train", "val", "heterologous"]:
+    r = json.load(open(f"{out}/eval-{split}/eval.json"))
+    h = r["headline"]
+    print(f"{split} ({r['num_frames']} frames), {h['setting']} {h['metric']} AP|{h['ap_metric']} (easy / moderate / hard):")
+    for c, v in h["ap"].items():
+        print(f"  {c:<11} {v['easy']:6.2f} / {v['moderate']:6.2f} / {v['hard']:6.2f}")
+PY
