@@ -34,20 +34,8 @@ mkdir -p "$OUT"
 # model file made absolute, the seed set and validation during training off (every model is
 # evaluated once at the end, below).
 for role in teacher student; do
-    python3 - "configs/train/${role}_tiny.json" "$OUT/$role.json" "$PWD" "$OUT/data" "$SEED" <<'EOF'
-import json, os, sys
-src, dst, repo, data, seed = sys.argv[1:]
-c = json.load(open(src))
-c["model"] = os.path.normpath(os.path.join(repo, "configs", "train", c["model"]))
-for s in c["data"].values():
-    if isinstance(s, dict):
-        s["root"] = os.path.abspath(data)
-        s["split_file"] = os.path.join(os.path.abspath(data), "single-infrastructure-split-data.json")
-c["train"]["seed"] = int(seed)
-c["train"]["val_every_epochs"] = 0
-c["threads"] = int(os.environ["RAYON_NUM_THREADS"])
-json.dump(c, open(dst, "w"), indent=2)
-EOF
+    scripts/retarget_config.py "configs/train/${role}_tiny.json" "$OUT/$role.json" "$OUT/data" \
+        --seed "$SEED" --no-val --threads "$THREADS"
 done
 
 train() { # name config steps [extra args…]

@@ -28,20 +28,8 @@ rm -rf "$OUT"
 mkdir -p "$OUT"
 # shellcheck disable=SC2086 # SYNTH_ARGS is a list of flags
 "$COBEV" synth --out "$OUT/data" --seed "$SEED" $SYNTH_ARGS > "$OUT/synth.txt"
-# A private copy of the config pointed at this run's data (the model file made absolute).
-python3 - "$CONFIG" "$OUT/train.json" "$OUT/data" "$SEED" <<'PY'
-import json, os, sys
-src, dst, data, seed = sys.argv[1:]
-c = json.load(open(src))
-if isinstance(c["model"], str):
-    c["model"] = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(src)), c["model"]))
-for s in c["data"].values():
-    if isinstance(s, dict):
-        s["root"] = os.path.abspath(data)
-        s["split_file"] = os.path.join(os.path.abspath(data), "single-infrastructure-split-data.json")
-c["train"]["seed"] = int(seed)
-json.dump(c, open(dst, "w"), indent=2)
-PY
+# A private copy of the config pointed at this run's data.
+scripts/retarget_config.py "$CONFIG" "$OUT/train.json" "$OUT/data" --seed "$SEED"
 
 start=$(date +%s)
 "$COBEV" train --config "$OUT/train.json" --out "$OUT/train" --quiet

@@ -21,18 +21,7 @@ COBEV=target/release/cobev
 rm -rf "$OUT"
 mkdir -p "$OUT"
 "$COBEV" synth --out "$OUT/data" > "$OUT/synth.txt"
-python3 - configs/train/tiny_synth.json "$OUT/train.json" "$OUT/data" <<'PY'
-import json, os, sys
-src, dst, data = sys.argv[1:]
-c = json.load(open(src))
-c["model"] = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(src)), c["model"]))
-for s in c["data"].values():
-    if isinstance(s, dict):
-        s["root"] = os.path.abspath(data)
-        s["split_file"] = os.path.join(os.path.abspath(data), "single-infrastructure-split-data.json")
-c["train"]["val_every_epochs"] = 0
-json.dump(c, open(dst, "w"), indent=2)
-PY
+scripts/retarget_config.py configs/train/tiny_synth.json "$OUT/train.json" "$OUT/data" --no-val
 for r in $(seq "$ROUNDS"); do
     for backend in fast candle; do
         COBEV_CONV=$backend "$COBEV" train --config "$OUT/train.json" --out "$OUT/$backend-$r" \
