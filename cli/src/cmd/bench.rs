@@ -7,14 +7,21 @@
 use anyhow::Context;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
+use cobev_data::augment::{BdaParams, IdaParams};
+use cobev_data::frames::{rigid, rot_y, CameraCalib, Vec3};
 use cobev_model::backbone::{ResNet, ResNetConfig};
+use cobev_model::batch::Batch;
 use cobev_model::camera_aware_hybrid_lifting::{DepthHeightNet, DepthHeightNetConfig};
+use cobev_model::config::DetectorConfig;
+use cobev_model::detector::Detector;
+use cobev_model::lifting_geometry::LiftingCamera;
 use cobev_model::neck::{SecondFpn, SecondFpnConfig};
 use cobev_ops::conv2d::bench::{
     dair_r50_shapes, format_table, median, min, time_passes, time_shape, ConvKind,
 };
 use cobev_ops::conv2d::{set_conv_backend, ConvBackend};
 use indicatif::{ProgressBar, ProgressStyle};
+use nalgebra::Matrix3;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -37,8 +44,10 @@ pub struct Args {
     /// Instead of single layers, time a whole network at 864×1536, batch 1: `r50` (the image
     /// backbone) or `image` (backbone + SECONDFPN + DepthHeightNet, everything before the
     /// voxel pooling). Forward in eval mode, and forward + backward in train mode (no warm-up
-    /// round: the passes take seconds to minutes).
-    #[arg(long, value_parser = ["r50", "image"])]
+    /// round: the passes take seconds to minutes); or `detector`, the whole DAIR-V2X-I R50
+    /// detector (configs/dair_r50_128x128.json: image branch, voxel pooling, CFS, BEV encoder,
+    /// head), forward in eval mode only.
+    #[arg(long, value_parser = ["r50", "image", "detector"])]
     model: Option<String>,
     /// Also write the markdown table to this file.
     #[arg(long)]
@@ -174,57 +183,110 @@ impl Net {
     }
 }
 
+/// The DAIR-V2X-I R50 detector (`configs/dair_r50_128x128.json`) with random weights and one
+/// random 864×1536 image from a DAIR-like camera (6.5 m high, pitched 12.5°).
+fn paper_detector() -> anyhow::Result<(Detector, Batch, VarMap)> {
+    let cfg = DetectorConfig::from_json(
+        include_str!("../../../configs/dair_r50_128x128.json"),
+        std::path::Path::new("configs/dair_r50_128x128.json"),
+    )?;
+    let vars = VarMap::new();
+    let det = Detector::new(
+        cfg.clone(),
+        VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu),
+    )?;
+    let r0 = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
+    let calib = CameraCalib {
+        k: Matrix3::new(2181.2, 0.0, 958.2, 0.0, 2176.5, 542.9, 0.0, 0.0, 1.0),
+        cam2ego: rigid(
+            &(rot_y(12.5f64.to_radians()) * r0),
+            &Vec3::new(0.0, 0.0, 6.5),
+        ),
+        image_size: (1920, 1080),
+    };
+    let [h, w] = cfg.frustum.final_dim;
+    let ida = IdaParams::test_time((1920, 1080), [h as u32, w as u32], [0.0, 0.0]);
+    let cam = LiftingCamera::new(calib, ida.matrix(), BdaParams::IDENTITY.matrix())?;
+    let vector: Vec<f32> = cam.camera_vector().iter().map(|&v| v as f32).collect();
+    let batch = Batch {
+        ids: vec!["bench".into()],
+        images: (Tensor::rand(0f32, 1f32, (1, 3, h, w), &Device::Cpu)? - 0.5)?,
+        cameras: vec![cam],
+        camera_vectors: Tensor::from_vec(vector, (1, 27), &Device::Cpu)?,
+        gt: vec![Vec::new()],
+    };
+    Ok((det, batch, vars))
+}
+
 /// `--model`: the whole network with candle's convs and with the fast ones, interleaved.
 fn run_model(which: &str, a: &Args) -> anyhow::Result<()> {
     let load_before = load_average();
-    let net = Net::new(which)?;
+    // (name, pass) pairs; every pass runs under both backends, interleaved.
+    type Pass<'a> = Box<dyn Fn() -> candle_core::Result<()> + 'a>;
+    let (net, detector);
     let img = (Tensor::rand(0f32, 1f32, (1, 3, 864, 1536), &Device::Cpu)? - 0.5)?;
     let camera = Tensor::rand(0f32, 1f32, (1, 27), &Device::Cpu)?;
+    let passes: Vec<(&str, Pass)> = if which == "detector" {
+        detector = paper_detector()?;
+        let (det, batch, _) = &detector;
+        // Eval mode only: train-mode BatchNorm1d over the camera vector needs a batch of two,
+        // which at this size is beyond a CI-class machine's memory for the backward; the
+        // training step is timed on the tiny config (scripts/train_step_bench.sh).
+        vec![(
+            "forward (eval)",
+            Box::new(move || det.forward(batch, false).map(drop)),
+        )]
+    } else {
+        net = Net::new(which)?;
+        let (net, img, camera) = (&net, &img, &camera);
+        vec![
+            (
+                "forward (eval)",
+                // Eval mode (BN on running statistics); the graph is dropped at once.
+                Box::new(move || net.loss(img, camera, false).map(|l| drop(l.detach()))),
+            ),
+            (
+                "forward + backward (train)",
+                Box::new(move || net.loss(img, camera, true)?.backward().map(drop)),
+            ),
+        ]
+    };
     let backends = [ConvBackend::Candle, ConvBackend::Fast];
-    let mut fwd = [Vec::new(), Vec::new()];
-    let mut step = [Vec::new(), Vec::new()];
+    let mut times = vec![[Vec::new(), Vec::new()]; passes.len()];
     // No warm-up round: each pass takes seconds to minutes, so one-time costs are noise.
-    let pb = ProgressBar::new((2 * backends.len() * a.reps) as u64);
+    let pb = ProgressBar::new((passes.len() * backends.len() * a.reps) as u64);
     for _ in 0..a.reps {
         for (i, &b) in backends.iter().enumerate() {
             set_conv_backend(b);
-            pb.set_message(format!("{which} {b:?} forward"));
-            let t = Instant::now();
-            // Eval mode (BN on running statistics); the graph is dropped at once.
-            let l = net.loss(&img, &camera, false)?.detach();
-            drop(l);
-            let tf = t.elapsed().as_secs_f64();
-            pb.inc(1);
-            pb.set_message(format!("{which} {b:?} forward+backward"));
-            let t = Instant::now();
-            let grads = net.loss(&img, &camera, true)?.backward()?;
-            drop(grads);
-            let ts = t.elapsed().as_secs_f64();
-            pb.inc(1);
-            fwd[i].push(tf);
-            step[i].push(ts);
+            for (p, (name, pass)) in passes.iter().enumerate() {
+                pb.set_message(format!("{which} {b:?} {name}"));
+                let t = Instant::now();
+                pass()?;
+                times[p][i].push(t.elapsed().as_secs_f64());
+                pb.inc(1);
+            }
         }
     }
     pb.finish_and_clear();
     set_conv_backend(ConvBackend::Fast);
     let s = |v: &[f64]| format!("{:.2} ({:.2})", median(v), min(v));
-    let report = format!(
+    let mut report = format!(
         "`{which}` at 864×1536, batch 1, f32, {} rayon threads, {} reps; load average {} before, {} after.\n\
          s = median (min) seconds; speed-up = candle median / fast median.\n\n\
-         | pass | candle s | fast s | speed-up |\n|---|---:|---:|---:|\n\
-         | forward (eval) | {} | {} | {:.1}× |\n\
-         | forward + backward (train) | {} | {} | {:.1}× |\n",
+         | pass | candle s | fast s | speed-up |\n|---|---:|---:|---:|\n",
         rayon::current_num_threads(),
         a.reps,
         load_before,
         load_average(),
-        s(&fwd[0]),
-        s(&fwd[1]),
-        median(&fwd[0]) / median(&fwd[1]),
-        s(&step[0]),
-        s(&step[1]),
-        median(&step[0]) / median(&step[1]),
     );
+    for ((name, _), [candle, fast]) in passes.iter().zip(&times) {
+        report += &format!(
+            "| {name} | {} | {} | {:.1}× |\n",
+            s(candle),
+            s(fast),
+            median(candle) / median(fast)
+        );
+    }
     println!("{report}");
     if let Some(path) = &a.out {
         cobev_data::error::write_atomic(path, report.as_bytes())
