@@ -45,14 +45,14 @@ use serde_json::json;
 use crate::checkpoint::{self, CheckpointState};
 use crate::config::TrainConfig;
 use crate::error::{PipelineError, Result};
-use crate::inference::{run_inference, InferFrame, InferOptions, Predictor};
+use crate::inference::{InferFrame, Predictor};
 use crate::init::seeded_var_builder;
 use crate::model::{build, loss_parts, DetectorPredictor, DetectorTrainee, SampleLoader};
 use crate::run::{
-    check_batch_size, check_files, configure_threads, eval_config, headline_json,
-    validate_detector, EvalOutcome, EvalRun, TrainRun,
+    check_batch_size, check_files, configure_threads, eval_config, run_spec, train_options,
+    validate_detector, validate_with, EvalOutcome, EvalRun, TrainRun,
 };
-use crate::train::{train, BatchLoader, Losses, RunSpec, RunSummary, TrainModel};
+use crate::train::{train, BatchLoader, Losses, RunSummary, TrainModel};
 
 /// Variable-name prefix of the distill adapter in a student's `VarMap`.
 pub const ADAPTER_PREFIX: &str = "distill_adapter";
@@ -408,10 +408,7 @@ pub fn train_teacher(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
     };
     let eval_cfg = eval_config(cfg)?;
     check_batch_size(cfg, train_ds.len())?;
-    let mut opts = cfg.train.clone();
-    if run.max_steps.is_some() {
-        opts.max_steps = run.max_steps;
-    }
+    let opts = train_options(cfg, run);
     if run.init_from.is_some() {
         return Err(PipelineError::invalid(
             "--init-from is not supported for teacher runs",
@@ -423,15 +420,7 @@ pub fn train_teacher(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
         cfg.augmentation,
         cfg.model.clone(),
     ));
-    let spec = RunSpec {
-        out_dir: run.out_dir.clone(),
-        resume: run.resume,
-        model_config: teacher_model_json(&cfg.model, &tcfg),
-        train_config: cfg.raw.clone(),
-        progress: run.progress,
-        deadline: run.deadline,
-        ignore_keys: crate::config::NOT_IN_WEIGHTS.to_vec(),
-    };
+    let spec = run_spec(run, teacher_model_json(&cfg.model, &tcfg), cfg.raw.clone());
     let (val_limit, batch) = (cfg.data.val_limit, opts.batch_size);
     let validate = |m: &TeacherTrainee, epoch: usize, step: u64| {
         let Some(ds) = &val_ds else { return Ok(None) };
@@ -448,24 +437,15 @@ pub fn train_teacher(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
             teacher: &view,
             base: DetectorPredictor::new(&det, ds, eval_cfg.protocol, batch),
         };
-        let out = run_inference(
+        validate_with(
             ds,
             &p,
-            &InferOptions {
-                limit: val_limit,
-                progress: false,
-                ..Default::default()
-            },
-        )?;
-        let r = crate::evaluation::evaluate(&out.frames, &eval_cfg)?;
-        let mut v = headline_json(&r);
-        tracing::info!(
-            "teacher validation after epoch {} (step {step}): {}",
-            epoch + 1,
-            v["ap"]
-        );
-        v["frames_per_s"] = json!(out.frames_per_s());
-        Ok(Some(v))
+            &eval_cfg,
+            val_limit,
+            "teacher validation",
+            epoch,
+            step,
+        )
     };
     train(&trainee, &varmap, loader, &opts, &spec, validate)
 }
@@ -692,10 +672,7 @@ pub fn train_student(cfg: &TrainConfig, run: &TrainRun, teacher: &Path) -> Resul
     };
     let eval_cfg = eval_config(cfg)?;
     check_batch_size(cfg, train_ds.len())?;
-    let mut opts = cfg.train.clone();
-    if run.max_steps.is_some() {
-        opts.max_steps = run.max_steps;
-    }
+    let opts = train_options(cfg, run);
     let dcfg = cfg.distill.clone().unwrap_or_default();
     let (varmap, trainee) = StudentTrainee::build(&cfg.model, &dcfg, frozen.teacher, opts.seed)?;
     if let (Some(init), false) = (&run.init_from, run.resume) {
@@ -737,15 +714,7 @@ pub fn train_student(cfg: &TrainConfig, run: &TrainRun, teacher: &Path) -> Resul
             }),
         );
     }
-    let spec = RunSpec {
-        out_dir: run.out_dir.clone(),
-        resume: run.resume,
-        model_config: cfg.model_json(),
-        train_config,
-        progress: run.progress,
-        deadline: run.deadline,
-        ignore_keys: crate::config::NOT_IN_WEIGHTS.to_vec(),
-    };
+    let spec = run_spec(run, cfg.model_json(), train_config);
     let (val_limit, batch) = (cfg.data.val_limit, opts.batch_size);
     let validate = |m: &StudentTrainee, epoch: usize, step: u64| {
         let Some(ds) = &val_ds else { return Ok(None) };

@@ -20,7 +20,7 @@ use crate::evaluation::{evaluate, evaluate_in_range, headline_table, write_repor
 use crate::inference::{run_inference, InferOptions};
 use crate::model::{build, from_checkpoint, DetectorPredictor, DetectorTrainee, SampleLoader};
 use crate::robustness::{sweep, SweepOptions, SweepResult};
-use crate::train::{train, RunSpec, RunSummary};
+use crate::train::{train, RunSpec, RunSummary, TrainOptions};
 
 /// Sizes the thread pools (rayon for loading and candle's elementwise ops, gemm through
 /// `RAYON_NUM_THREADS`). Only the first call in a process has an effect.
@@ -216,10 +216,7 @@ pub fn train_config(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
     };
     let eval_cfg = eval_config(cfg)?;
     check_batch_size(cfg, train_ds.len())?;
-    let mut opts = cfg.train.clone();
-    if run.max_steps.is_some() {
-        opts.max_steps = run.max_steps;
-    }
+    let opts = train_options(cfg, run);
     let (varmap, det) = build(&cfg.model, opts.seed)?;
     if let (Some(init), false) = (&run.init_from, run.resume) {
         let dir = crate::checkpoint::resolve(init)?;
@@ -239,15 +236,7 @@ pub fn train_config(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
         cfg.augmentation,
         cfg.model.clone(),
     ));
-    let spec = RunSpec {
-        out_dir: run.out_dir.clone(),
-        resume: run.resume,
-        model_config: cfg.model_json(),
-        train_config: cfg.raw.clone(),
-        progress: run.progress,
-        deadline: run.deadline,
-        ignore_keys: crate::config::NOT_IN_WEIGHTS.to_vec(),
-    };
+    let spec = run_spec(run, cfg.model_json(), cfg.raw.clone());
     let val_limit = cfg.data.val_limit;
     let batch = opts.batch_size;
     let validate = |m: &DetectorTrainee, epoch: usize, step: u64| {
@@ -255,6 +244,33 @@ pub fn train_config(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
         validate_detector(&m.detector(), ds, &eval_cfg, batch, val_limit, epoch, step)
     };
     train(&trainee, &varmap, loader, &opts, &spec, validate)
+}
+
+/// The optimisation settings of a run: the config's, with the run's step budget.
+pub(crate) fn train_options(cfg: &TrainConfig, run: &TrainRun) -> TrainOptions {
+    let mut opts = cfg.train.clone();
+    if run.max_steps.is_some() {
+        opts.max_steps = run.max_steps;
+    }
+    opts
+}
+
+/// Where and how a run writes: `model_config` is what its checkpoints fingerprint,
+/// `train_config` what they store for the record.
+pub(crate) fn run_spec(
+    run: &TrainRun,
+    model_config: serde_json::Value,
+    train_config: serde_json::Value,
+) -> RunSpec {
+    RunSpec {
+        out_dir: run.out_dir.clone(),
+        resume: run.resume,
+        model_config,
+        train_config,
+        progress: run.progress,
+        deadline: run.deadline,
+        ignore_keys: crate::config::NOT_IN_WEIGHTS.to_vec(),
+    }
 }
 
 /// BatchNorm1d on the camera vectors (and BatchNorm in general) needs more than one value per
@@ -291,16 +307,30 @@ pub fn validate_detector(
     step: u64,
 ) -> Result<Option<serde_json::Value>> {
     let p = DetectorPredictor::new(det, ds, eval_cfg.protocol, batch);
+    validate_with(ds, &p, eval_cfg, limit, "validation", epoch, step)
+}
+
+/// [`validate_detector`] for any predictor (a distillation teacher's too); `what` names it in
+/// the log.
+pub(crate) fn validate_with<P: crate::inference::Predictor>(
+    ds: &Arc<Dataset>,
+    predictor: &P,
+    eval_cfg: &EvalConfig,
+    limit: Option<usize>,
+    what: &str,
+    epoch: usize,
+    step: u64,
+) -> Result<Option<serde_json::Value>> {
     let opts = InferOptions {
         limit,
         progress: false,
         ..Default::default()
     };
-    let out = run_inference(ds, &p, &opts)?;
+    let out = run_inference(ds, predictor, &opts)?;
     let r = evaluate(&out.frames, eval_cfg)?;
     let mut v = headline_json(&r);
     tracing::info!(
-        "validation after epoch {} (step {step}): {}",
+        "{what} after epoch {} (step {step}): {}",
         epoch + 1,
         v["ap"]
     );
