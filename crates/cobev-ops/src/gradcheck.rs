@@ -73,6 +73,19 @@ impl GradCheckReport {
     }
 }
 
+/// max |a − b| over all elements (any float dtype, computed in f64): the comparison every
+/// fast-vs-reference test makes.
+pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
+    if a.dims() != b.dims() {
+        bail!("max_abs_diff: shapes {:?} and {:?}", a.dims(), b.dims());
+    }
+    (a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?
+        .abs()?
+        .flatten_all()?
+        .max(0)?
+        .to_scalar::<f64>()
+}
+
 /// Standard-normal f64 tensor of the given shape from a seeded RNG (candle has no CPU seeding).
 pub fn seeded_randn(shape: &[usize], seed: u64, device: &Device) -> Result<Tensor> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);

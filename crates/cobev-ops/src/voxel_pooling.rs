@@ -574,7 +574,7 @@ impl CustomOp3 for PoolBwd {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::gradcheck::{check_gradients, seeded_randn, GradCheckConfig};
+    use crate::gradcheck::{check_gradients, max_abs_diff, seeded_randn, GradCheckConfig};
     use candle_core::Device;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
@@ -642,31 +642,16 @@ mod tests {
             let fast = voxel_pooling(&prob, &ctx, &plans).unwrap();
             let naive = voxel_pooling_naive(&prob, &ctx, &plans).unwrap();
             assert_eq!(fast.dims(), &[b, c, voxels]);
-            let diff = (fast - naive)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f64>()
-                .unwrap();
+            let diff = max_abs_diff(&fast, &naive).unwrap();
             assert!(diff < 1e-12, "case {case}: max diff {diff}");
 
             // f32 too (both sum in the same per-voxel order, so only rounding of the products).
             let p32 = prob.to_dtype(DType::F32).unwrap();
             let c32 = ctx.to_dtype(DType::F32).unwrap();
-            let d32 = (voxel_pooling(&p32, &c32, &plans).unwrap()
-                - voxel_pooling_naive(&p32, &c32, &plans).unwrap())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
+            let d32 = max_abs_diff(
+                &voxel_pooling(&p32, &c32, &plans).unwrap(),
+                &voxel_pooling_naive(&p32, &c32, &plans).unwrap(),
+            )
             .unwrap();
             assert!(d32 < 1e-5, "case {case}: f32 max diff {d32}");
         }

@@ -39,12 +39,7 @@ pub fn f64s(t: &Tensor) -> Vec<f64> {
 }
 
 pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
-    assert_eq!(a.dims(), b.dims(), "shape mismatch");
-    f64s(a)
-        .iter()
-        .zip(f64s(b))
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
+    cobev_ops::gradcheck::max_abs_diff(a, b).unwrap()
 }
 
 /// max |a − b| / max(|b|_∞, tiny): the error relative to the reference's largest magnitude.
