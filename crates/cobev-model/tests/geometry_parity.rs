@@ -9,8 +9,6 @@ use candle_core::Tensor;
 use cobev_data::augment::{BdaParams, IdaParams};
 use cobev_data::frames::{CameraCalib, Mat4};
 use cobev_data::{dair, rope3d};
-use cobev_model::config::GridConfig;
-use cobev_model::frustum::{DepthBins, FrustumConfig, HeightBins};
 use cobev_model::lifting_geometry::{lift_depth, lift_height, LiftingCamera, LiftingTransform};
 use cobev_model::partial_pillar_pooling::LiftingPlanner;
 use cobev_model::Convention;
@@ -20,42 +18,8 @@ use serde_json::Value;
 
 const ROPE3D_TOKEN: &str = "148711_yz2n151d20211124air_420_1637216135_1637217683_60_obstacle";
 
-fn arr3(v: &Value) -> [f64; 3] {
-    let a: Vec<f64> = serde_json::from_value(v.clone()).unwrap();
-    [a[0], a[1], a[2]]
-}
-
-/// The reference config of a case: frustum and grid.
-fn case_config(meta: &Value) -> (FrustumConfig, GridConfig) {
-    let c = &meta["config"];
-    let [dmin, dmax, dstep] = arr3(&c["d_bound"]);
-    let [hmin, hmax, hn] = arr3(&c["height_bound"]);
-    let fd: Vec<usize> = serde_json::from_value(c["final_dim"].clone()).unwrap();
-    let frustum = FrustumConfig {
-        final_dim: [fd[0], fd[1]],
-        downsample: c["downsample_factor"].as_u64().unwrap() as usize,
-        depth: DepthBins {
-            min: dmin,
-            max: dmax,
-            step: dstep,
-        },
-        height: HeightBins {
-            min: hmin,
-            max: hmax,
-            count: hn as usize,
-            alpha: 1.5,
-        },
-    };
-    let grid = GridConfig {
-        x_bound: arr3(&c["x_bound"]),
-        y_bound: arr3(&c["y_bound"]),
-        z_bound: arr3(&c["z_bound"]),
-    };
-    (frustum, grid)
-}
-
 fn planner(meta: &Value, cache: usize) -> LiftingPlanner {
-    let (f, g) = case_config(meta);
+    let (f, g) = fixture_configs(meta);
     LiftingPlanner::new(&f, &g, Convention::Reference, cache).unwrap()
 }
 

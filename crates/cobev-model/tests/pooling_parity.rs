@@ -17,8 +17,6 @@ use std::sync::Arc;
 use candle_core::{DType, Device, Tensor};
 use cobev_data::augment::{BdaParams, IdaParams};
 use cobev_data::frames::{rigid, rot_y, rot_z, CameraCalib, Vec3};
-use cobev_model::config::GridConfig;
-use cobev_model::frustum::{DepthBins, FrustumConfig, HeightBins};
 use cobev_model::lifting_geometry::LiftingCamera;
 use cobev_model::partial_pillar_pooling::{LiftingPlanner, VoxelGrid};
 use cobev_model::Convention;
@@ -26,40 +24,6 @@ use cobev_ops::voxel_pooling::{voxel_pooling, PoolingPlan, DROPPED};
 use common::*;
 use nalgebra::Matrix3;
 use serde_json::Value;
-
-fn arr3(v: &Value) -> [f64; 3] {
-    let a: Vec<f64> = serde_json::from_value(v.clone()).unwrap();
-    [a[0], a[1], a[2]]
-}
-
-fn configs(meta: &Value) -> (FrustumConfig, GridConfig) {
-    let c = &meta["config"];
-    let [dmin, dmax, dstep] = arr3(&c["d_bound"]);
-    let [hmin, hmax, hn] = arr3(&c["height_bound"]);
-    let fd: Vec<usize> = serde_json::from_value(c["final_dim"].clone()).unwrap();
-    (
-        FrustumConfig {
-            final_dim: [fd[0], fd[1]],
-            downsample: c["downsample_factor"].as_u64().unwrap() as usize,
-            depth: DepthBins {
-                min: dmin,
-                max: dmax,
-                step: dstep,
-            },
-            height: HeightBins {
-                min: hmin,
-                max: hmax,
-                count: hn as usize,
-                alpha: 1.5,
-            },
-        },
-        GridConfig {
-            x_bound: arr3(&c["x_bound"]),
-            y_bound: arr3(&c["y_bound"]),
-            z_bound: arr3(&c["z_bound"]),
-        },
-    )
-}
 
 /// The fixture's camera `[b][n]` from its design parameters (README §1: cam→ego
 /// R = Rz(yaw)·Ry(pitch)·R0·Rz(roll), t = (x, y, height)), with the test-time ida of a
@@ -108,7 +72,7 @@ fn check_case(case: &str) {
     let meta = meta(&format!("{dir}/meta.json"));
     let inp = load(&format!("{dir}/inputs.safetensors"));
     let out = load(&format!("{dir}/outputs.safetensors"));
-    let (fcfg, gcfg) = configs(&meta);
+    let (fcfg, gcfg) = fixture_configs(&meta);
     let grid = VoxelGrid::new(&gcfg, Convention::Reference);
     let [nx, ny, nz] = grid.dims;
     let voxels = nx * ny * nz;
@@ -226,7 +190,7 @@ fn b2n2() {
 #[test]
 fn planner_pool_equals_outer_product() {
     let meta = meta("voxel_pooling/b2n2/meta.json");
-    let (fcfg, gcfg) = configs(&meta);
+    let (fcfg, gcfg) = fixture_configs(&meta);
     let planner = LiftingPlanner::new(&fcfg, &gcfg, Convention::Paper, 8).unwrap();
     let cams: Vec<Vec<LiftingCamera>> = (0..2)
         .map(|b| (0..2).map(|n| camera(&meta, b, n)).collect())
