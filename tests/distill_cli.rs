@@ -261,20 +261,14 @@ fn teacher_trains_student_distils_export_has_only_the_student() {
         s(&tck),
     ]);
     assert!(e.contains("teacher"), "{e}");
-    std::fs::remove_file(data.join("velodyne").join(format!(
-        "{}.pcd",
-        std::fs::read_dir(data.join("velodyne"))
-            .unwrap()
-            .next()
-            .unwrap()
-            .unwrap()
-            .path()
-            .file_stem()
-            .unwrap()
-            .to_str()
-            .unwrap()
-    )))
-    .unwrap();
+    // One frame's point cloud goes missing.
+    let pcd = std::fs::read_dir(data.join("velodyne"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    std::fs::remove_file(pcd).unwrap();
     let e = fails(&[
         "train",
         "--config",
