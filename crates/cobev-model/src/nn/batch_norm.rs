@@ -143,12 +143,10 @@ impl BatchNorm {
         (d(&self.weight), d(&self.bias))
     }
 
-    /// `x·scale + shift` with `scale`, `shift` of shape [C] broadcast along dim 1.
+    /// `x·scale + shift` with `scale`, `shift` of shape [C] broadcast along dim 1 (one pass
+    /// forward and backward: `cobev_ops::channel_affine`).
     fn apply(x: &Tensor, scale: &Tensor, shift: &Tensor) -> Result<Tensor> {
-        let mut shape = vec![1usize; x.rank()];
-        shape[1] = x.dim(1)?;
-        x.broadcast_mul(&scale.reshape(shape.as_slice())?)?
-            .broadcast_add(&shift.reshape(shape.as_slice())?)
+        cobev_ops::channel_affine::channel_affine(x, scale, shift)
     }
 
     fn forward_impl(&self, x: &Tensor, train: bool) -> Result<Tensor> {
@@ -175,7 +173,9 @@ impl BatchNorm {
             let mean = xt.mean_keepdim(1)?;
             let var = xt.broadcast_sub(&mean)?.sqr()?.mean_keepdim(1)?;
             let (mean, var) = (mean.flatten_all()?, var.flatten_all()?);
-            let mo = self.cfg.momentum;
+            let mo = MOMENTUM_OVERRIDE
+                .with(|m| m.get())
+                .unwrap_or(self.cfg.momentum);
             let rm = self.running_mean.as_tensor();
             let rv = self.running_var.as_tensor();
             let new_rm = ((rm * (1.0 - mo))? + (mean.detach().to_dtype(rm.dtype())? * mo)?)?;
@@ -201,6 +201,25 @@ impl BatchNorm {
         };
         Self::apply(x, &scale, &shift)
     }
+}
+
+thread_local! {
+    static MOMENTUM_OVERRIDE: std::cell::Cell<Option<f64>> = const { std::cell::Cell::new(None) };
+}
+
+/// Runs `f` with the running-statistics momentum of every BatchNorm forwarded on this thread
+/// replaced by `momentum`. With momentum 1/k on the k-th of N batches, the running statistics
+/// end as the plain average of the N batches' statistics ("precise BN",
+/// [`crate::detector::Detector::recalibrate_batch_norm`]).
+pub fn with_momentum<R>(momentum: f64, f: impl FnOnce() -> R) -> R {
+    struct Restore(Option<f64>);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            MOMENTUM_OVERRIDE.with(|m| m.set(self.0));
+        }
+    }
+    let _restore = Restore(MOMENTUM_OVERRIDE.with(|m| m.replace(Some(momentum))));
+    f()
 }
 
 impl ModuleT for BatchNorm {
