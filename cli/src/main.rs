@@ -23,6 +23,8 @@ enum Command {
     Analyze(cmd::analyze::Args),
     /// Time stock candle's convolutions against the project's, side by side (R50 shapes).
     Bench(cmd::bench::Args),
+    /// The geometric ceiling of a detector config: ground truth snapped to its frustum and bins.
+    Ceiling(cmd::ceiling::Args),
     /// Print the class mappings of the DAIR-V2X-I and Rope3D benchmarks.
     Classes(cmd::classes::Args),
     /// The main job: synthetic set, a few minutes of training, evaluation, overlays, analyses.
@@ -35,6 +37,8 @@ enum Command {
     Infer(cmd::infer::Args),
     /// Print a frame's calibration and objects; write its boxes on the image and in BEV (PNG).
     Inspect(cmd::inspect::Args),
+    /// Evaluate every checkpoint of a training run: AP against the step (JSON + PNG).
+    LearningCurve(cmd::learning_curve::Args),
     /// Parameter counts of a detector config, per module (no weights are allocated).
     ModelInfo(cmd::model_info::Args),
     /// Robustness sweep of a checkpoint under seeded calibration noise (focal, roll, pitch).
@@ -56,12 +60,14 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Analyze(a) => cmd::analyze::run(a),
         Command::Bench(a) => cmd::bench::run(a),
+        Command::Ceiling(a) => cmd::ceiling::run(a),
         Command::Classes(a) => cmd::classes::run(a),
         Command::Demo(a) => cmd::demo::run(a),
         Command::Eval(a) => cmd::eval::run(a),
         Command::Export(a) => cmd::export::run(a),
         Command::Infer(a) => cmd::infer::run(a),
         Command::Inspect(a) => cmd::inspect::run(a),
+        Command::LearningCurve(a) => cmd::learning_curve::run(a),
         Command::ModelInfo(a) => cmd::model_info::run(a),
         Command::Perturb(a) => cmd::perturb::run(a),
         Command::Synth(a) => cmd::synth::run(a),

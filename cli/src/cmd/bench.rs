@@ -214,6 +214,7 @@ fn paper_detector() -> anyhow::Result<(Detector, Batch, VarMap)> {
         cameras: vec![cam],
         camera_vectors: Tensor::from_vec(vector, (1, 27), &Device::Cpu)?,
         gt: vec![Vec::new()],
+        lift_targets: None,
     };
     Ok((det, batch, vars))
 }

@@ -13,10 +13,10 @@ use cobev_viz::{BoxKind, FrameBox};
 
 use super::inspect;
 
-/// The tiny detector and its training recipe on the synthetic set (the files of `configs/`,
+/// The CPU detector and its training recipe on the synthetic set (the files of `configs/`,
 /// embedded so the demo runs from any folder).
-const TINY_MODEL: &str = include_str!("../../../configs/tiny.json");
-const TINY_TRAIN: &str = include_str!("../../../configs/train/tiny_synth.json");
+const DEMO_MODEL: &str = include_str!("../../../configs/cpu_r18.json");
+const DEMO_TRAIN: &str = include_str!("../../../configs/train/cpu_r18_synth.json");
 
 /// Where the demo's starting checkpoint lives in the repository (see its README.md for the
 /// command that made it).
@@ -25,8 +25,9 @@ fn bundled_checkpoint() -> PathBuf {
 }
 
 /// The main job on the embedded synthetic dataset: generate the set, inspect a few frames,
-/// train the tiny config for a few minutes, evaluate on the val split, draw the detections and
-/// the range/height analyses, and print where everything went.
+/// evaluate the shipped checkpoint of the CPU config (trained on another synthetic set, so
+/// every camera here is new to it) or train it for a few minutes, evaluate on the val split,
+/// draw the detections and the range/height analyses, and print where everything went.
 #[derive(clap::Args)]
 pub struct Args {
     /// Run folder: data/, inspect/, train/, eval/, overlays/, analysis/ (train/ is recreated).
@@ -35,10 +36,11 @@ pub struct Args {
     /// Seed of the synthetic set.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Training budget in minutes (wall clock).
-    #[arg(long, default_value_t = 4.0)]
-    pub train_minutes: f64,
-    /// Start from this checkpoint of the tiny config [default: the repository's
+    /// Training (fine-tuning) budget in minutes (wall clock) [default: 0 with a starting
+    /// checkpoint, 4 without].
+    #[arg(long)]
+    pub train_minutes: Option<f64>,
+    /// Start from this checkpoint of the CPU config [default: the repository's
     /// assets/demo-checkpoint when present, else from scratch].
     #[arg(long)]
     pub init_from: Option<PathBuf>,
@@ -54,6 +56,8 @@ pub struct Args {
 fn step_data(out: &Path, seed: u64) -> anyhow::Result<SynthSummary> {
     let cfg = SynthConfig {
         seed,
+        // The dense depth/height supervision's targets, for fine-tuning or training.
+        depth: true,
         ..SynthConfig::default()
     };
     let s = generate(&cfg, &out.join("data"))?;
@@ -81,10 +85,10 @@ fn step_inspect(out: &Path, data: &SynthSummary) -> anyhow::Result<Vec<PathBuf>>
     Ok(written)
 }
 
-/// The demo's training config: the tiny recipe pointed at the demo's data.
+/// The demo's training config: the CPU recipe pointed at the demo's data.
 fn demo_config(out: &Path, data: &SynthSummary) -> anyhow::Result<TrainConfig> {
-    let mut cfg: serde_json::Value = serde_json::from_str(TINY_TRAIN)?;
-    let model: serde_json::Value = serde_json::from_str(TINY_MODEL)?;
+    let mut cfg: serde_json::Value = serde_json::from_str(DEMO_TRAIN)?;
+    let model: serde_json::Value = serde_json::from_str(DEMO_MODEL)?;
     let root = std::path::absolute(&data.root)?;
     let split = root.join(cobev_synth::SPLIT_FILE);
     cfg["model"] = model;
@@ -144,39 +148,52 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
         _ => None,
     };
-    match &init {
-        Some(p) => println!("training from {} for {} min", p.display(), a.train_minutes),
-        None => println!(
-            "training from scratch for {} min (no bundled checkpoint)",
-            a.train_minutes
-        ),
-    }
+    let minutes = a
+        .train_minutes
+        .unwrap_or(if init.is_some() { 0.0 } else { 4.0 });
     let train_dir = a.out.join("train");
-    if train_dir.exists() {
-        std::fs::remove_dir_all(&train_dir)
-            .with_context(|| format!("clearing {}", train_dir.display()))?;
-    }
-    let summary = train_config(
-        &cfg,
-        &TrainRun {
-            out_dir: train_dir.clone(),
-            resume: false,
-            progress: true,
-            max_steps: None,
-            init_from: init,
-            deadline: Some(Instant::now() + Duration::from_secs_f64(a.train_minutes * 60.0)),
-        },
-    )?;
-    let ckpt = summary
-        .last_checkpoint
-        .clone()
-        .context("training wrote no checkpoint")?;
-    println!(
-        "trained {} steps in {:.0} s ({:.2} samples/s)",
-        summary.losses.len(),
-        summary.wall_s,
-        summary.samples_per_s
-    );
+    let mut trained = None;
+    let ckpt = if minutes > 0.0 {
+        match &init {
+            Some(p) => println!("fine-tuning {} for {minutes} min", p.display()),
+            None => println!("training from scratch for {minutes} min (no bundled checkpoint)"),
+        }
+        if train_dir.exists() {
+            std::fs::remove_dir_all(&train_dir)
+                .with_context(|| format!("clearing {}", train_dir.display()))?;
+        }
+        let summary = train_config(
+            &cfg,
+            &TrainRun {
+                out_dir: train_dir.clone(),
+                resume: false,
+                progress: true,
+                max_steps: None,
+                init_from: init,
+                deadline: Some(Instant::now() + Duration::from_secs_f64(minutes * 60.0)),
+            },
+        )?;
+        println!(
+            "trained {} steps in {:.0} s ({:.2} samples/s)",
+            summary.losses.len(),
+            summary.wall_s,
+            summary.samples_per_s
+        );
+        let c = summary
+            .last_checkpoint
+            .clone()
+            .context("training wrote no checkpoint")?;
+        trained = Some(summary);
+        c
+    } else {
+        let c =
+            init.context("no starting checkpoint and --train-minutes 0: nothing to evaluate")?;
+        println!(
+            "evaluating {} (trained on another synthetic set: every camera here is new to it)",
+            c.display()
+        );
+        c
+    };
 
     let eval = eval_checkpoint(
         &cfg,
@@ -199,7 +216,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let adir = a.out.join("analysis");
     let mut analysis = Vec::new();
     for (stem, spec) in [("range", BinSpec::range()), ("height", BinSpec::height())] {
-        let r = analyze_run("tiny", &eval.frames, &eval_cfg, &spec, Some(&heights))?;
+        let r = analyze_run("cpu_r18", &eval.frames, &eval_cfg, &spec, Some(&heights))?;
         let (_, png) = write_analysis(&[r], &eval_cfg.classes, &sel, &adir, stem)?;
         analysis.push(png);
     }
@@ -212,8 +229,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     println!("  dataset        {}", data.root.display());
     println!("  inspections    {}", a.out.join("inspect").display());
     println!("  checkpoint     {}", ckpt.display());
-    println!("  metrics log    {}", summary.metrics_log.display());
-    println!("  loss curve     {}", summary.loss_curve.display());
+    if let Some(summary) = &trained {
+        println!("  metrics log    {}", summary.metrics_log.display());
+        println!("  loss curve     {}", summary.loss_curve.display());
+    }
     println!("  predictions    {}", eval.pred_dir.display());
     println!(
         "  evaluation     {} / {}",

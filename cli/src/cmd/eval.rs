@@ -191,6 +191,11 @@ pub struct CheckpointArgs {
     /// Output folder of checkpoint mode.
     #[arg(long, default_value = "runs/eval", requires = "checkpoint")]
     pub out: PathBuf,
+    /// Before evaluating, re-estimate the BatchNorm running statistics as the average over
+    /// this many training batches (augmented as in training; "precise BN"). The checkpoint is
+    /// not changed.
+    #[arg(long, default_value_t = 0, requires = "checkpoint")]
+    pub recalibrate_bn: usize,
 }
 
 fn run_checkpoint(a: &Args, ckpt: &Path) -> anyhow::Result<()> {
@@ -221,6 +226,7 @@ fn run_checkpoint(a: &Args, ckpt: &Path) -> anyhow::Result<()> {
         limit: a.model.limit,
         batch_size: None,
         progress: true,
+        recalibrate_bn: a.model.recalibrate_bn,
     };
     let o = cobev_pipeline::run::eval_checkpoint(&cfg, ckpt, &run)?;
     print!("{}", o.result.table());

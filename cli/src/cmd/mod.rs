@@ -1,11 +1,13 @@
 pub mod analyze;
 pub mod bench;
+pub mod ceiling;
 pub mod classes;
 pub mod demo;
 pub mod eval;
 pub mod export;
 pub mod infer;
 pub mod inspect;
+pub mod learning_curve;
 pub mod model_info;
 pub mod perturb;
 pub mod synth;

@@ -20,6 +20,10 @@ pub struct Args {
     /// Also ray-cast a virtual-LiDAR point cloud per frame (velodyne/{id}.pcd).
     #[arg(long)]
     pub lidar: bool,
+    /// Also write each frame's exact depth map (depth/{id}.png, 16-bit PNG, depth · 256): the
+    /// dense depth/height supervision's source.
+    #[arg(long)]
+    pub depth: bool,
     /// Scale of image sizes (and focal lengths), 0.1–4 [default: 1].
     #[arg(long, alias = "scale")]
     pub image_scale: Option<f64>,
@@ -46,6 +50,7 @@ impl Args {
                 .unwrap_or(d.frames_per_intersection),
             image_scale: self.image_scale.unwrap_or(d.image_scale),
             lidar: self.lidar,
+            depth: self.depth,
             heterologous_every: self.heterologous_every.unwrap_or(d.heterologous_every),
             val_every: self.val_every.unwrap_or(d.val_every),
             min_visible_pixels: self.min_visible_pixels.unwrap_or(d.min_visible_pixels),

@@ -307,8 +307,12 @@ impl IdaParams {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct IdaRandomConfig {
-    /// [min, max] of the resize factor r (absolute, not relative to the test-time resize).
+    /// [min, max] of the resize factor r: absolute (the reference's), or with `relative` a
+    /// factor on the test-time resize of each image (for sets of mixed image sizes).
     pub resize_lim: [f64; 2],
+    /// `resize_lim` multiplies the image's test-time resize (default: absolute).
+    #[serde(default)]
+    pub relative: bool,
     /// [min, max] of the rotation ρ, degrees.
     pub rot_lim_deg: [f64; 2],
     /// Probability of a horizontal flip (the reference's `rand_flip` is a fair coin: 0.5).
@@ -393,7 +397,10 @@ impl IdaAugConfig {
         };
         let (w, h) = (image_wh.0 as f64, image_wh.1 as f64);
         let (fh, fw) = (self.final_dim[0] as i64, self.final_dim[1] as i64);
-        let resize = uniform(rng, rc.resize_lim[0], rc.resize_lim[1]);
+        let mut resize = uniform(rng, rc.resize_lim[0], rc.resize_lim[1]);
+        if rc.relative {
+            resize *= self.test_params(image_wh).resize;
+        }
         let (new_w, new_h) = ((w * resize) as i64, (h * resize) as i64);
         let bot = uniform(rng, self.bot_pct_lim[0], self.bot_pct_lim[1]);
         let crop_h = ((1.0 - bot) * new_h as f64) as i64 - fh;

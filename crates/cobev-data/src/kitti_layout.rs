@@ -235,6 +235,7 @@ impl KittiLayout {
             ground,
             objects,
             points,
+            depth_points: None,
         })
     }
 }

@@ -8,6 +8,7 @@
 pub mod augment;
 pub mod classes;
 pub mod dair;
+pub mod depth_map;
 pub mod error;
 pub mod frames;
 pub mod image_io;

@@ -610,6 +610,7 @@ impl Rope3dDataset {
             ground,
             objects,
             points: None,
+            depth_points: None,
         })
     }
 }

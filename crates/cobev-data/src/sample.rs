@@ -109,6 +109,26 @@ pub struct Sample {
     pub objects: Vec<SampleObject>,
     /// LiDAR points in the ego frame (x, y, z, intensity), when loaded and available.
     pub points: Option<Vec<Point>>,
+    /// Points with a known depth for the lifting supervision, ego frame (x, y, z): a dense
+    /// depth map unprojected, or the LiDAR points ([`DepthSource`]); `None` when not asked
+    /// for or not available.
+    pub depth_points: Option<Vec<[f32; 3]>>,
+}
+
+/// Where the depth/height supervision's points come from (`depth_points` of a dataset spec).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DepthSource {
+    /// No depth points.
+    #[default]
+    None,
+    /// The dense depth map `depth/{id}.png` (`data-specs/synthetic.md`); missing is an error.
+    DepthMap,
+    /// The frame's LiDAR cloud (DAIR `velodyne/*.pcd`, KITTI export `velodyne/*.bin`); missing
+    /// is an error.
+    Lidar,
+    /// The depth map if the frame has one, else its LiDAR cloud if it has one, else none.
+    Auto,
 }
 
 /// What a sample load produces.
@@ -120,6 +140,8 @@ pub struct SampleOptions {
     pub load_points: bool,
     /// DAIR label folder (BEVHeight/CoBEV use `label/camera`).
     pub dair_labels: LabelSource,
+    /// Fill [`Sample::depth_points`] from this source.
+    pub depth_source: DepthSource,
 }
 
 impl SampleOptions {
@@ -129,6 +151,7 @@ impl SampleOptions {
             classes: ClassList::training(map),
             load_points: false,
             dair_labels: LabelSource::Camera,
+            depth_source: DepthSource::None,
         }
     }
 }
@@ -152,10 +175,77 @@ impl Source {
 
     /// Loads the sample of frame `id`.
     pub fn load(&self, id: &str, opts: &SampleOptions) -> Result<Sample> {
-        match self {
+        let mut s = match self {
             Source::Dair(d) => load_dair(d, id, opts),
             Source::Rope3d(d) => d.sample(id, &opts.classes),
             Source::Kitti(d) => d.sample(id, &opts.classes, opts.load_points),
+        }?;
+        if opts.depth_source != DepthSource::None {
+            s.depth_points = self.depth_points(&s, opts.depth_source)?;
+        }
+        Ok(s)
+    }
+
+    /// The dense depth map file of a frame, where the layout has one (DAIR and KITTI exports:
+    /// `depth/{id}.png` beside `image`); `None` for Rope3D.
+    pub fn depth_map_path(&self, id: &str) -> Option<PathBuf> {
+        match self {
+            Source::Dair(d) => Some(d.root().join("depth").join(format!("{id}.png"))),
+            Source::Kitti(d) => Some(d.root().join("training/depth").join(format!("{id}.png"))),
+            Source::Rope3d(_) => None,
+        }
+    }
+
+    /// The LiDAR cloud of a frame, read when the layout has one.
+    fn lidar_points(&self, s: &Sample, required: bool) -> Result<Option<Vec<Point>>> {
+        if let Some(p) = &s.points {
+            return Ok(Some(p.clone()));
+        }
+        match self {
+            Source::Dair(d) => {
+                let path = d.pointcloud_path(&s.id)?;
+                if !required && !path.is_file() {
+                    return Ok(None);
+                }
+                Ok(Some(pcd::read_points(path)?))
+            }
+            Source::Kitti(d) => {
+                let path = d.velodyne_path(&s.id);
+                if !required && !path.is_file() {
+                    return Ok(None);
+                }
+                Ok(Some(pcd::read_bin(path)?))
+            }
+            Source::Rope3d(d) if required => Err(DataError::invalid(
+                d.root(),
+                "Rope3D has no point clouds: `depth_points` = \"lidar\" cannot be used",
+            )),
+            Source::Rope3d(_) => Ok(None),
+        }
+    }
+
+    fn depth_points(&self, s: &Sample, src: DepthSource) -> Result<Option<Vec<[f32; 3]>>> {
+        let from_map = |path: &Path| -> Result<Vec<[f32; 3]>> {
+            let m = crate::depth_map::read_depth_png(path)?;
+            m.ego_points(&s.calib, 1, path)
+        };
+        let from_lidar = |p: Vec<Point>| p.into_iter().map(|q| [q[0], q[1], q[2]]).collect();
+        match src {
+            DepthSource::None => Ok(None),
+            DepthSource::DepthMap => match self.depth_map_path(&s.id) {
+                Some(p) => Ok(Some(from_map(&p)?)),
+                None => Err(DataError::invalid(
+                    self.root(),
+                    "this layout has no depth maps: `depth_points` = \"depth-map\" cannot be used",
+                )),
+            },
+            DepthSource::Lidar => Ok(self.lidar_points(s, true)?.map(from_lidar)),
+            DepthSource::Auto => {
+                if let Some(p) = self.depth_map_path(&s.id).filter(|p| p.is_file()) {
+                    return Ok(Some(from_map(&p)?));
+                }
+                Ok(self.lidar_points(s, false)?.map(from_lidar))
+            }
         }
     }
 }
@@ -188,6 +278,7 @@ fn load_dair(d: &DairDataset, id: &str, opts: &SampleOptions) -> Result<Sample> 
         calib,
         objects,
         points,
+        depth_points: None,
     })
 }
 
@@ -340,6 +431,9 @@ pub struct DatasetSpec {
     pub load_points: bool,
     #[serde(default)]
     pub dair_labels: LabelSource,
+    /// Points for the depth/height supervision ([`DepthSource`]; default none).
+    #[serde(default)]
+    pub depth_points: DepthSource,
 }
 
 impl DatasetSpec {
@@ -363,6 +457,7 @@ impl DatasetSpec {
             classes: None,
             load_points: false,
             dair_labels: LabelSource::Camera,
+            depth_points: DepthSource::None,
         }
     }
 
@@ -382,6 +477,7 @@ impl DatasetSpec {
             classes,
             load_points: self.load_points,
             dair_labels: self.dair_labels,
+            depth_source: self.depth_points,
         })
     }
 

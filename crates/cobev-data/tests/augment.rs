@@ -502,7 +502,32 @@ fn random_ida_config() -> IdaAugConfig {
             resize_lim: [0.7, 0.9],
             rot_lim_deg: [-5.4, 5.4],
             flip_prob: 0.5,
+            relative: false,
         }),
+    }
+}
+
+/// A relative `resize_lim` scales each image's own test-time resize, so images of different
+/// sizes get the same zoom range.
+#[test]
+fn relative_resize_multiplies_the_test_time_resize() {
+    let cfg = IdaAugConfig {
+        final_dim: [160, 288],
+        bot_pct_lim: [0.0, 0.0],
+        random: Some(IdaRandomConfig {
+            resize_lim: [0.9, 1.1],
+            rot_lim_deg: [0.0, 0.0],
+            flip_prob: 0.0,
+            relative: true,
+        }),
+    };
+    for wh in [(480u32, 270u32), (800, 450)] {
+        let base = cfg.test_params(wh).resize;
+        for i in 0..20 {
+            let p = cfg.sample(wh, true, &mut aug_rng(3, i, RngStream::Ida));
+            let f = p.resize / base;
+            assert!((0.9..=1.1).contains(&f), "{wh:?}: factor {f}");
+        }
     }
 }
 
@@ -577,6 +602,7 @@ fn bad_ranges_name_the_field_and_the_allowed_range() {
         resize_lim: [0.9, 0.7],
         rot_lim_deg: [0.0, 0.0],
         flip_prob: 0.0,
+        relative: false,
     });
     let e = cfg.validate().unwrap_err();
     assert_eq!(e.field, "ida.random.resize_lim");

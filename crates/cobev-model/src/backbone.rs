@@ -600,22 +600,38 @@ impl CountParams for ResNet {
     }
 }
 
-/// Loads a torchvision ResNet checkpoint converted by `scripts/convert_torchvision_resnet.py`
-/// into the backbone variables under `model_prefix` (e.g. `"img_backbone."`, or `""` for a
-/// bare [`ResNet`]). Every backbone variable must be in the file with its shape; a classifier
-/// head (`fc.*`) in the file is ignored, any other extra key is an error. The error names every
-/// missing, unexpected and mis-shaped key.
+/// Loads torchvision ResNet weights into the backbone variables under `model_prefix` (e.g.
+/// `"backbone.img_backbone."`, or `""` for a bare [`ResNet`]): the `.pth` file torchvision
+/// publishes (a PyTorch zip pickle, read without Python; a `state_dict` key is looked into when
+/// the top level has none) or the safetensors `scripts/convert_torchvision_resnet.py` writes.
+/// The format is recognised by content. Every backbone variable must be in the file with its
+/// shape; a classifier head (`fc.*`) in the file is ignored, any other extra key is an error.
+/// The error names every missing, unexpected and mis-shaped key.
 pub fn load_torchvision_weights(
     varmap: &VarMap,
     path: impl AsRef<Path>,
     model_prefix: &str,
 ) -> std::result::Result<WeightsReport, WeightsError> {
     let path = path.as_ref();
-    let mut tensors =
-        candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| WeightsError::Read {
-            path: path.to_path_buf(),
-            source: Box::new(e),
-        })?;
+    let read_err = |e: candle_core::Error| WeightsError::Read {
+        path: path.to_path_buf(),
+        source: Box::new(e),
+    };
+    let mut magic = [0u8; 4];
+    let is_zip = std::fs::File::open(path)
+        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut magic))
+        .map(|_| magic == *b"PK\x03\x04")
+        .map_err(|e| read_err(e.into()))?;
+    let mut tensors: std::collections::HashMap<String, Tensor> = if is_zip {
+        let mut v = candle_core::pickle::read_all(path).map_err(read_err)?;
+        if v.is_empty() {
+            v = candle_core::pickle::read_all_with_key(path, Some("state_dict"))
+                .map_err(read_err)?;
+        }
+        v.into_iter().collect()
+    } else {
+        candle_core::safetensors::load(path, &Device::Cpu).map_err(read_err)?
+    };
     tensors.retain(|k, _| !k.starts_with("fc."));
     let opts = LoadOptions {
         model_prefix: model_prefix.to_string(),

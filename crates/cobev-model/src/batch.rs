@@ -11,6 +11,8 @@ use cobev_data::augment::{BdaParams, IdaParams};
 use cobev_data::sample::{ClassList, Sample};
 
 use crate::config::DetectorConfig;
+use crate::depth_height_supervision::LiftTargets;
+use crate::frustum::Frustum;
 use crate::image_norm::normalize_rgb;
 use crate::lifting_geometry::LiftingCamera;
 use crate::targets::GtObject;
@@ -46,6 +48,9 @@ pub struct Batch {
     pub camera_vectors: Tensor,
     /// Ground truth in the bda-augmented ego frame, labels indexing `cfg.head.class_names()`.
     pub gt: Vec<Vec<GtObject>>,
+    /// Per-cell depth/height bin targets, when some sample carries depth points and the
+    /// config's loss weighs them (`depth_height_supervision`).
+    pub lift_targets: Option<LiftTargets>,
 }
 
 impl Batch {
@@ -120,12 +125,28 @@ impl Batch {
             gt.push(objs);
         }
         let b = samples.len();
+        let supervised = cfg.loss.depth_weight > 0.0 || cfg.loss.height_weight > 0.0;
+        let lift_targets = if supervised && samples.iter().any(|s| s.depth_points.is_some()) {
+            let frustum = Frustum::new(&cfg.frustum, cfg.convention)
+                .map_err(|e| candle_core::Error::Msg(format!("detector config: {e}")))?;
+            let points: Vec<Option<&[[f32; 3]]>> =
+                samples.iter().map(|s| s.depth_points.as_deref()).collect();
+            Some(LiftTargets::build(
+                &points,
+                &cameras,
+                &frustum,
+                &cfg.frustum,
+            )?)
+        } else {
+            None
+        };
         Ok(Batch {
             ids: samples.iter().map(|s| s.id.clone()).collect(),
             images: Tensor::from_vec(images, (b, 3, fh, fw), device)?,
             cameras,
             camera_vectors: Tensor::from_vec(vectors, (b, 27), device)?,
             gt,
+            lift_targets,
         })
     }
 }

@@ -228,6 +228,12 @@ pub struct ImageBackboneConfig {
     pub frozen_stages: i32,
     /// Keep every BatchNorm in eval mode during training.
     pub norm_eval: bool,
+    /// torchvision ResNet weights (`.pth` as torchvision publishes them, or converted
+    /// `.safetensors`) loaded into the backbone before training. Without them nothing is
+    /// frozen: `frozen_stages` applies only to pretrained weights (freezing a random stem
+    /// would keep it random).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pretrained: Option<std::path::PathBuf>,
 }
 
 impl Default for ImageBackboneConfig {
@@ -236,11 +242,21 @@ impl Default for ImageBackboneConfig {
             depth: 101,
             frozen_stages: 0,
             norm_eval: false,
+            pretrained: None,
         }
     }
 }
 
 impl ImageBackboneConfig {
+    /// The stages actually frozen: `frozen_stages` with pretrained weights, none (−1) without.
+    pub fn effective_frozen_stages(&self) -> i32 {
+        if self.pretrained.is_some() {
+            self.frozen_stages
+        } else {
+            -1
+        }
+    }
+
     /// Channels of C2..C5.
     pub fn stage_channels(&self) -> [usize; 4] {
         let e = if self.depth >= 50 { 4 } else { 1 };
@@ -332,6 +348,29 @@ pub struct LiftingConfig {
     pub mid_channels: usize,
     /// Dropout probability after each ASPP (the reference's 0.5; active in training only).
     pub aspp_dropout: f64,
+    /// How the 27-d camera vector is normalised before the camera-aware MLPs.
+    #[serde(default, skip_serializing_if = "CameraNorm::is_batch")]
+    pub camera_norm: CameraNorm,
+}
+
+/// The normalisation of the camera vector (DepthHeightNet's `bn`, a BatchNorm1d(27)).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CameraNorm {
+    /// The reference's BatchNorm1d, batch statistics in training. On the small batches of a CPU
+    /// run, drawn from a few fixed cameras, those statistics are degenerate (a camera repeated
+    /// across the batch has zero variance) and far from the running ones used at inference.
+    #[default]
+    Batch,
+    /// The same layer in eval mode throughout, its statistics set once from the training set's
+    /// camera vectors before training (a fixed standardisation: training and inference agree).
+    Frozen,
+}
+
+impl CameraNorm {
+    pub fn is_batch(&self) -> bool {
+        *self == CameraNorm::Batch
+    }
 }
 
 impl Default for LiftingConfig {
@@ -341,6 +380,7 @@ impl Default for LiftingConfig {
             context_channels: 80,
             mid_channels: 512,
             aspp_dropout: 0.5,
+            camera_norm: CameraNorm::Batch,
         }
     }
 }
@@ -693,6 +733,10 @@ impl TargetConfig {
     }
 }
 
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
+}
+
 /// The detection loss.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -706,6 +750,13 @@ pub struct LossConfig {
     pub bbox_weight: f64,
     /// Per-channel weights of the regression target (length = the head's code size).
     pub code_weights: Vec<f64>,
+    /// Weight of the dense depth supervision (`depth_height_supervision`; BEVDepth uses 3).
+    /// 0 = off, the paper's default.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub depth_weight: f64,
+    /// Weight of the dense height supervision. 0 = off, the paper's default.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub height_weight: f64,
 }
 
 impl Default for LossConfig {
@@ -716,6 +767,8 @@ impl Default for LossConfig {
             heatmap_weight: 1.0,
             bbox_weight: 0.25,
             code_weights: vec![1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.5, 0.5],
+            depth_weight: 0.0,
+            height_weight: 0.0,
         }
     }
 }
@@ -726,6 +779,8 @@ impl LossConfig {
         in_range_f64("focal_gamma", self.focal_gamma, 0.0, 10.0)?;
         in_range_f64("heatmap_weight", self.heatmap_weight, 0.0, 1e3)?;
         in_range_f64("bbox_weight", self.bbox_weight, 0.0, 1e3)?;
+        in_range_f64("depth_weight", self.depth_weight, 0.0, 1e3)?;
+        in_range_f64("height_weight", self.height_weight, 0.0, 1e3)?;
         if self.code_weights.len() != code_size {
             return Err(ConfigError::new(
                 "code_weights",
@@ -887,6 +942,29 @@ impl DetectorConfig {
             .map_err(|e| e.within("decode"))?;
 
         // Cross-section relations.
+        for (field, w, has) in [
+            (
+                "loss.depth_weight",
+                self.loss.depth_weight,
+                self.lifting.mode.has_depth(),
+            ),
+            (
+                "loss.height_weight",
+                self.loss.height_weight,
+                self.lifting.mode.has_height(),
+            ),
+        ] {
+            if w > 0.0 && !has {
+                return Err(ConfigError::new(
+                    field,
+                    w.to_string(),
+                    format!(
+                        "0: lifting.mode = {:?} has no such branch to supervise",
+                        self.lifting.mode
+                    ),
+                ));
+            }
+        }
         let strides = &self.image_neck.upsample_strides;
         // SECONDFPN levels must all land on the same map: C2 is at stride 4 of the input, so
         // level i (stride 4·2^i) times its upsample factor must equal `image.downsample`.

@@ -23,8 +23,9 @@ use crate::batch::Batch;
 use crate::bev_encoder::BevEncoder;
 use crate::camera_aware_hybrid_lifting::{DepthHeightNet, DepthHeightNetConfig};
 use crate::centerpoint_head::{CenterPointHead, HeadOutput};
-use crate::config::{DetectorConfig, GridConfig, LiftingMode};
+use crate::config::{CameraNorm, DetectorConfig, GridConfig, LiftingMode};
 use crate::decode::{decode, DecodeSpec, Detection};
+use crate::depth_height_supervision::bin_bce_loss;
 use crate::fusion::Fusion;
 use crate::losses::{detection_loss, DetectionLoss};
 use crate::neck::{SecondFpn, SecondFpnConfig};
@@ -33,13 +34,16 @@ use crate::param_count::{is_buffer, shape_only, varmap_shapes, ParamTable};
 use crate::partial_pillar_pooling::LiftingPlanner;
 use crate::targets::{build_targets, TargetSpec};
 
+/// Parameter prefix of the camera vector's BatchNorm1d (`lifting.camera_norm`).
+pub const CAMERA_NORM_PREFIX: &str = "backbone.depth_height_net.bn.";
+
 /// Camera sets whose voxel index is kept (a fixed roadside camera needs one entry).
 pub const PLAN_CACHE: usize = 64;
 
 /// The image backbone's mmdet `ResNet` settings.
 pub fn image_backbone_config(cfg: &DetectorConfig) -> ResNetConfig {
     ResNetConfig {
-        frozen_stages: cfg.backbone.frozen_stages,
+        frozen_stages: cfg.backbone.effective_frozen_stages(),
         norm_eval: cfg.backbone.norm_eval,
         ..ResNetConfig::image_backbone(cfg.backbone.depth)
     }
@@ -81,6 +85,17 @@ pub fn pooling_grid(cfg: &DetectorConfig) -> GridConfig {
     g
 }
 
+/// The camera branch's output ([`Detector::lift`]).
+#[derive(Debug, Clone)]
+pub struct Lifted {
+    /// The fused BEV map [B, C, Y, X].
+    pub bev: Tensor,
+    /// Softmax over the depth bins [B, N_D, fH, fW] (depth modes).
+    pub depth_prob: Option<Tensor>,
+    /// Softmax over the height bins [B, N_H, fH, fW] (height modes).
+    pub height_prob: Option<Tensor>,
+}
+
 /// The CoBEV detector.
 pub struct Detector {
     cfg: DetectorConfig,
@@ -104,8 +119,11 @@ impl Detector {
         let bb = vb.pp("backbone");
         let img_backbone = ResNet::new(image_backbone_config(&cfg), bb.pp("img_backbone"))?;
         let img_neck = SecondFpn::new(image_neck_config(&cfg), bb.pp("img_neck"))?;
-        let depth_height_net =
+        let mut depth_height_net =
             DepthHeightNet::new(lifting_net_config(&cfg), bb.pp("depth_height_net"))?;
+        if cfg.lifting.camera_norm == CameraNorm::Frozen {
+            depth_height_net.bn.freeze();
+        }
         let c = cfg.lifting.context_channels;
         let fuser = match cfg.lifting.mode {
             LiftingMode::Hybrid => Some(Fusion::new(
@@ -153,6 +171,11 @@ impl Detector {
 
     /// The fused BEV map [B, C, Y, X] of a batch.
     pub fn bev_features(&self, batch: &Batch, train: bool) -> Result<Tensor> {
+        Ok(self.lift(batch, train)?.bev)
+    }
+
+    /// The camera branch of a batch: the fused BEV map and the bin distributions it pooled.
+    pub fn lift(&self, batch: &Batch, train: bool) -> Result<Lifted> {
         let (b, _, h, w) = batch.images.dims4()?;
         let [fh, fw] = self.cfg.frustum.final_dim;
         if (h, w) != (fh, fw) || batch.cameras.len() != b {
@@ -187,16 +210,23 @@ impl Detector {
                 .collect();
             Ok(Some(self.planner.pool(&p.unsqueeze(1)?, &ctx, &ps)?))
         };
-        let d = pool(lift.depth_prob()?, true)?;
-        let hv = pool(lift.height_prob()?, false)?;
-        match (&self.fuser, d, hv) {
-            (Some(f), Some(d), Some(hv)) => f.forward_t(&d, &hv, train),
+        let depth_prob = lift.depth_prob()?;
+        let height_prob = lift.height_prob()?;
+        let d = pool(depth_prob.clone(), true)?;
+        let hv = pool(height_prob.clone(), false)?;
+        let bev = match (&self.fuser, d, hv) {
+            (Some(f), Some(d), Some(hv)) => f.forward_t(&d, &hv, train)?,
             (None, Some(v), None) | (None, None, Some(v)) => {
                 // [B, C, X, Y, 1] → [B, C, Y, X].
-                v.squeeze(4)?.transpose(2, 3)?.contiguous()
+                v.squeeze(4)?.transpose(2, 3)?.contiguous()?
             }
             _ => bail!("detector: lifting outputs do not match the lifting mode"),
-        }
+        };
+        Ok(Lifted {
+            bev,
+            depth_prob,
+            height_prob,
+        })
     }
 
     /// Head outputs of a batch.
@@ -209,9 +239,52 @@ impl Detector {
     /// Training step's forward: the loss pieces against the batch's ground truth (BatchNorm in
     /// train mode).
     pub fn forward_train(&self, batch: &Batch) -> Result<DetectionLoss> {
-        let out = self.forward(batch, true)?;
+        let lifted = self.lift(batch, true)?;
+        let x = self.bev_encoder.forward_t(&lifted.bev, true)?;
+        let out = self.head.forward_t(&x, true)?;
         let targets = build_targets(&self.target_spec, &batch.gt);
-        detection_loss(&out, &targets, &self.cfg.loss)
+        let mut loss = detection_loss(&out, &targets, &self.cfg.loss)?;
+        if let Some(t) = &batch.lift_targets {
+            let lc = &self.cfg.loss;
+            for (w, prob, bins, slot) in [
+                (
+                    lc.depth_weight,
+                    &lifted.depth_prob,
+                    &t.depth_bins,
+                    &mut loss.depth,
+                ),
+                (
+                    lc.height_weight,
+                    &lifted.height_prob,
+                    &t.height_bins,
+                    &mut loss.height,
+                ),
+            ] {
+                if let (true, Some(p)) = (w > 0.0, prob) {
+                    let l = bin_bce_loss(p, bins, w)?;
+                    loss.total = (&loss.total + &l)?;
+                    *slot = Some(l);
+                }
+            }
+        }
+        Ok(loss)
+    }
+
+    /// Re-estimates every trainable BatchNorm's running statistics as the average of their
+    /// batch statistics over `batches` (forward passes in train mode, nothing else changes):
+    /// inference then normalises with what the final weights produce, not with a momentum
+    /// average that lags behind them. Returns the number of batches used.
+    pub fn recalibrate_batch_norm<I>(&self, batches: I) -> Result<usize>
+    where
+        I: IntoIterator<Item = Result<Batch>>,
+    {
+        let mut k = 0;
+        for b in batches {
+            let b = b?;
+            k += 1;
+            crate::nn::batch_norm::with_momentum(1.0 / k as f64, || self.forward(&b, true))?;
+        }
+        Ok(k)
     }
 
     /// Inference: decoded, NMS-filtered boxes per sample (BatchNorm in eval mode).
@@ -221,12 +294,18 @@ impl Detector {
     }
 
     /// Whether a parameter of this network trains: not a BatchNorm statistic and not in a frozen
-    /// stage of the image backbone (`frozen_stages`: the stem, then layer1..k).
+    /// stage of the image backbone (`frozen_stages`: the stem, then layer1..k; only with
+    /// pretrained weights, `ImageBackboneConfig::effective_frozen_stages`).
     pub fn is_trainable(&self, name: &str) -> bool {
         if is_buffer(name) {
             return false;
         }
-        let fs = self.cfg.backbone.frozen_stages;
+        if self.cfg.lifting.camera_norm == CameraNorm::Frozen
+            && name.starts_with(CAMERA_NORM_PREFIX)
+        {
+            return false;
+        }
+        let fs = self.cfg.backbone.effective_frozen_stages();
         let ib = "backbone.img_backbone.";
         let Some(rest) = name.strip_prefix(ib) else {
             return true;

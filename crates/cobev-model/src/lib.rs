@@ -19,6 +19,8 @@
 //! * [`cfs`]: Complementary Feature Selection (two selection stages, paper or reference output).
 //! * [`fusion`]: every fuser of the fusion ablation behind one enum, [`fusion::Fusion`], built
 //!   from `config::FusionConfig` (CFS, Add, Concat, Channel/Spatial Attention₃D, VisFuser).
+//! * [`depth_height_supervision`]: optional dense depth/height targets from LiDAR or depth maps
+//!   and BEVDepth's bin cross-entropy (off in the paper's configs).
 //! * [`volume_reduction`]: G_fuse, the 3-D residual blocks and height-strided convs down to the
 //!   `[B, C, Y, X]` BEV map.
 //!
@@ -34,6 +36,7 @@ pub mod centerpoint_head;
 pub mod cfs;
 pub mod config;
 pub mod decode;
+pub mod depth_height_supervision;
 pub mod detector;
 pub mod frustum;
 pub mod fusion;

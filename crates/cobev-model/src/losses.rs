@@ -1,6 +1,7 @@
 //! The detection loss of BEVHeight/CoBEV's head (`BEVHeightHead.loss`; architecture.md §5):
 //! per task, a Gaussian focal loss on the heatmap plus a weighted L1 loss on the regression
-//! maps at the target cells, summed over tasks. There is no depth or height supervision.
+//! maps at the target cells, summed over tasks. The reference has no depth or height
+//! supervision; the optional one is in `depth_height_supervision`.
 //!
 //! * heatmap: p = clamp(σ(x), 1e−4, 1 − 1e−4);
 //!   `Σ −log(p + ε)(1 − p)^α [t = 1] − log(1 − p + ε) p^α (1 − t)^γ` (ε = 1e−12, mmdet's
@@ -34,9 +35,14 @@ pub struct TaskLoss {
 /// The detection loss and its pieces.
 #[derive(Debug, Clone)]
 pub struct DetectionLoss {
-    /// Σ over tasks of heatmap + bbox: what training minimises.
+    /// Σ over tasks of heatmap + bbox, plus the lifting supervision when on: what training
+    /// minimises.
     pub total: Tensor,
     pub tasks: Vec<TaskLoss>,
+    /// The dense depth supervision (`depth_height_supervision`), when on.
+    pub depth: Option<Tensor>,
+    /// The dense height supervision, when on.
+    pub height: Option<Tensor>,
 }
 
 impl DetectionLoss {
@@ -174,5 +180,10 @@ pub fn detection_loss(
         Some(t) => t,
         None => bail!("loss: the head has no tasks"),
     };
-    Ok(DetectionLoss { total, tasks })
+    Ok(DetectionLoss {
+        total,
+        tasks,
+        depth: None,
+        height: None,
+    })
 }

@@ -79,6 +79,7 @@ fn sample(classes: &ClassList) -> Sample {
             object("Tram", classes, Some(b(40.0, 0.0))),        // dropped by the map
         ],
         points: None,
+        depth_points: None,
     }
 }
 

@@ -173,6 +173,7 @@ fn random_batch(cfg: &DetectorConfig, b: usize) -> Batch {
         cameras: cams,
         camera_vectors: Tensor::from_vec(vecs, (b, 27), &Device::Cpu).unwrap(),
         gt: vec![Vec::new(); b],
+        lift_targets: None,
     }
 }
 

@@ -92,6 +92,7 @@ fn batch(cfg: &DetectorConfig, images: Tensor) -> Batch {
             vec![o(22.0, 1.0, 4.5, 1.9, 0), o(30.0, -4.0, 0.6, 0.6, 1)],
             vec![o(26.0, 3.0, 4.2, 1.8, 0)],
         ],
+        lift_targets: None,
     }
 }
 

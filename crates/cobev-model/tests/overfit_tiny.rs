@@ -7,10 +7,11 @@
 //!
 //! Two departures from plain training, both about memorising two frames rather than
 //! learning: the ASPP dropout is off (a 0.5 dropout in the lifting keeps the regression
-//! from ever fitting exactly), and the decoding check runs BatchNorm on the batch's own
+//! from ever fitting exactly), and the check while training runs BatchNorm on the batch's own
 //! statistics — the two training frames themselves — because the running averages of the
 //! momentum-0.01 BatchNorms (SECONDFPN, the 3-D encoders) lag hundreds of steps behind
-//! weights that change this fast.
+//! weights that change this fast. The final check is in inference mode (running statistics),
+//! after `Detector::recalibrate_batch_norm` has re-estimated them on the training frames.
 //!
 //! Sized for CI on 2 cores (a few minutes in the dev profile). The numbers it prints (steps,
 //! loss curve, IoUs, wall time) are those of the final report.
@@ -227,15 +228,26 @@ fn tiny_config_overfits_two_synthetic_frames() {
             }
         }
     }
-    // For the record: the same check with the running statistics (inference mode).
-    let eval_mode = det.forward_infer(&batch).unwrap();
-    let eval_hits = eval_mode
-        .iter()
-        .zip(&gts)
-        .flat_map(|(d, g)| best_ious(d, g))
-        .filter(|&i| i > IOU)
-        .count();
-    println!("  with running BatchNorm statistics: {eval_hits}/{n_gt} boxes with 3D IoU > {IOU}");
+    // Inference mode: the running statistics, first as training left them (for the record),
+    // then re-estimated on the training frames (precise BN), which is what is asserted.
+    let eval_hits = |det: &Detector| {
+        det.forward_infer(&batch)
+            .unwrap()
+            .iter()
+            .zip(&gts)
+            .flat_map(|(d, g)| best_ious(d, g))
+            .filter(|&i| i > IOU)
+            .count()
+    };
+    let lagging = eval_hits(&det);
+    println!("  with the momentum running statistics: {lagging}/{n_gt} boxes with 3D IoU > {IOU}");
+    let used = det
+        .recalibrate_batch_norm(std::iter::once(Ok(batch.clone())))
+        .unwrap();
+    let recalibrated = eval_hits(&det);
+    println!(
+        "  with statistics re-estimated over {used} batch: {recalibrated}/{n_gt} boxes with 3D IoU > {IOU}"
+    );
     let (first, last) = (losses[0], *losses.last().unwrap());
     let min_iou = ious.iter().cloned().fold(f64::INFINITY, f64::min);
     let mean_iou = ious.iter().sum::<f64>() / ious.len().max(1) as f64;
@@ -254,5 +266,9 @@ fn tiny_config_overfits_two_synthetic_frames() {
         solved_at.is_some(),
         "after {MAX_STEPS} steps only {}/{n_gt} boxes reach 3D IoU > {IOU}: {ious:?}",
         ious.iter().filter(|&&i| i > IOU).count()
+    );
+    assert_eq!(
+        recalibrated, n_gt,
+        "inference mode (recalibrated running statistics) finds {recalibrated}/{n_gt}"
     );
 }

@@ -79,6 +79,7 @@ fn one_step_reaches_every_trainable_parameter() {
         cameras: cams,
         camera_vectors: Tensor::from_vec(vecs, (2, 27), &dev).unwrap(),
         gt,
+        lift_targets: None,
     };
     let trainable = det.trainable_vars(&vm);
     let vars: Vec<_> = trainable.iter().map(|(_, v)| v.clone()).collect();

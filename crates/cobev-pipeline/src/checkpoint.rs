@@ -297,6 +297,11 @@ pub fn check_config_ignoring(
             for k in ignore {
                 m.remove(*k);
             }
+            // Where the backbone's starting weights were read from does not change what
+            // trained weights mean.
+            if let Some(b) = m.get_mut("backbone").and_then(|b| b.as_object_mut()) {
+                b.remove("pretrained");
+            }
         }
         v
     };

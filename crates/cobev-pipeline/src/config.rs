@@ -132,9 +132,13 @@ impl TrainConfig {
             .filter(|p| !p.as_os_str().is_empty())
             .unwrap_or(Path::new("."))
             .to_path_buf();
-        let model = match &file.model {
+        let mut model_base = base.clone();
+        let mut model = match &file.model {
             serde_json::Value::String(p) => {
                 let mp = resolve(&base, Path::new(p));
+                if let Some(d) = mp.parent() {
+                    model_base = d.to_path_buf();
+                }
                 DetectorConfig::from_json_file(&mp)
                     .map_err(|e| DataError::invalid(path, format!("`model` = {p:?}: {e}")))?
             }
@@ -150,6 +154,20 @@ impl TrainConfig {
                 .into())
             }
         };
+        // A relative `backbone.pretrained` is relative to the file that names it.
+        if let Some(p) = &model.backbone.pretrained {
+            let p = resolve(&model_base, p);
+            if !p.is_file() {
+                return Err(invalid(
+                    path,
+                    format!(
+                        "`model.backbone.pretrained` = {}: no such file",
+                        p.display()
+                    ),
+                ));
+            }
+            model.backbone.pretrained = Some(p);
+        }
         let mut data = file.data;
         resolve_spec(&base, &mut data.train);
         if let Some(v) = &mut data.val {

@@ -584,6 +584,7 @@ pub fn infer_images(
             image,
             objects: Vec::new(),
             points: None,
+            depth_points: None,
         };
         let frame = InferFrame {
             index: written.len(),

@@ -22,10 +22,13 @@
 //! * [`run`]: one entry point per `cobev` subcommand.
 //! * [`export`]: deployment bundles (folded BatchNorm, f32/f16 weights, fixed-camera index
 //!   tables) and running them on images.
+//! * [`ceiling`]: a config's geometric ceiling (ground truth snapped to its frustum and bins).
+//! * [`learning_curve`]: every checkpoint of a run evaluated, AP against the step (JSON, PNG).
 //! * [`analysis`]: range- and camera-height-binned AP of one or several models on one figure.
 
 pub mod analysis;
 pub mod bn_fold;
+pub mod ceiling;
 pub mod checkpoint;
 pub mod clip;
 pub mod config;
@@ -35,6 +38,7 @@ pub mod evaluation;
 pub mod export;
 pub mod inference;
 pub mod init;
+pub mod learning_curve;
 pub mod loader;
 pub mod metrics;
 pub mod model;

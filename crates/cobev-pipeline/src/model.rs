@@ -50,8 +50,8 @@ pub fn from_checkpoint(
     Ok((vm, det, state))
 }
 
-/// The logged parts of a detection loss: `heatmap` and `bbox`, each summed over the tasks
-/// (detached).
+/// The logged parts of a detection loss: `heatmap` and `bbox`, each summed over the tasks,
+/// and `depth` / `height` when the lifting is supervised (detached).
 pub fn loss_parts(
     l: &cobev_model::losses::DetectionLoss,
 ) -> Result<std::collections::BTreeMap<String, candle_core::Tensor>> {
@@ -67,6 +67,11 @@ pub fn loss_parts(
     let mut parts = std::collections::BTreeMap::new();
     parts.insert("heatmap".to_string(), sum(heat)?);
     parts.insert("bbox".to_string(), sum(bbox)?);
+    for (name, t) in [("depth", &l.depth), ("height", &l.height)] {
+        if let Some(t) = t {
+            parts.insert(name.to_string(), t.detach());
+        }
+    }
     Ok(parts)
 }
 
@@ -166,6 +171,56 @@ impl SampleLoader {
             .bda
             .sample(true, &mut aug_rng(epoch_seed, i as u64, RngStream::Bda));
         Ok((s, SampleAugmentation { ida, bda }))
+    }
+}
+
+impl SampleLoader {
+    /// Sets the camera vector's normalisation (`lifting.camera_norm = frozen`) to the mean and
+    /// variance of the camera vectors of up to `n` training samples spread evenly over the
+    /// split, each with its epoch-0 augmentation drawn (`epoch_seed`): what the network sees.
+    pub fn set_camera_norm_stats(&self, vm: &VarMap, n: usize, epoch_seed: u64) -> Result<()> {
+        use cobev_model::lifting_geometry::LiftingCamera;
+        let len = self.ds.len();
+        let n = n.clamp(1, len.max(1));
+        let picks: Vec<usize> = (0..n).map(|k| k * len / n).collect();
+        let vectors = picks
+            .par_iter()
+            .map(|&i| {
+                let (s, a) = self.sample(i, epoch_seed)?;
+                let cam = LiftingCamera::new(s.calib.clone(), a.ida.matrix(), a.bda.matrix())
+                    .map_err(|e| PipelineError::invalid(format!("sample {}: {e}", s.id)))?;
+                Ok(cam.camera_vector())
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let m = vectors.len() as f64;
+        let mut mean = [0f64; 27];
+        for v in &vectors {
+            for (a, x) in mean.iter_mut().zip(v) {
+                *a += x / m;
+            }
+        }
+        let mut var = [0f64; 27];
+        for v in &vectors {
+            for ((a, x), mu) in var.iter_mut().zip(v).zip(&mean) {
+                *a += (x - mu).powi(2) / m;
+            }
+        }
+        let data = vm.data().lock().unwrap_or_else(|p| p.into_inner());
+        for (name, vals) in [("running_mean", mean), ("running_var", var)] {
+            let key = format!("{}{name}", cobev_model::detector::CAMERA_NORM_PREFIX);
+            let Some(v) = data.get(&key) else {
+                return Err(PipelineError::invalid(format!(
+                    "the detector has no `{key}`"
+                )));
+            };
+            let vals: Vec<f32> = vals.iter().map(|&x| x as f32).collect();
+            v.set(&candle_core::Tensor::from_vec(vals, 27, &Device::Cpu)?.to_dtype(v.dtype())?)?;
+        }
+        tracing::info!(
+            samples = vectors.len(),
+            "camera-vector normalisation set from the training split"
+        );
+        Ok(())
     }
 }
 

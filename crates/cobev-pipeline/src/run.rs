@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use cobev_data::kitti_layout::read_id_list;
 use cobev_data::rope3d::Rope3dProtocol;
-use cobev_data::sample::{Dataset, DatasetFormat, Source};
+use cobev_data::sample::{Dataset, DatasetFormat, DatasetSpec, DepthSource, Source};
 use cobev_data::DataError;
 use cobev_eval::binned::{ApSelect, BinSpec};
 use cobev_eval::{EvalConfig, EvalResult};
@@ -21,6 +21,7 @@ use crate::inference::{run_inference, InferOptions};
 use crate::model::{build, from_checkpoint, DetectorPredictor, DetectorTrainee, SampleLoader};
 use crate::robustness::{sweep, SweepOptions, SweepResult};
 use crate::train::{train, RunSpec, RunSummary, TrainOptions};
+use cobev_model::config::CameraNorm;
 
 /// Sizes the thread pools (rayon for loading and candle's elementwise ops, gemm through
 /// `RAYON_NUM_THREADS`). Only the first call in a process has an effect.
@@ -204,7 +205,7 @@ pub fn train_config(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
         );
     }
     configure_threads(cfg.threads);
-    let train_ds = Arc::new(cfg.data.train.open()?);
+    let train_ds = Arc::new(supervised_spec(cfg).open()?);
     check_files(&train_ds)?;
     let val_ds = match &cfg.data.val {
         Some(v) => {
@@ -230,12 +231,32 @@ pub fn train_config(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
         crate::checkpoint::load_model(&dir, &varmap)?;
         tracing::info!("initialised from {}", dir.display());
     }
+    if let (Some(p), None, false) = (&cfg.model.backbone.pretrained, &run.init_from, run.resume) {
+        let r =
+            cobev_model::backbone::load_torchvision_weights(&varmap, p, "backbone.img_backbone.")
+                .map_err(|e| PipelineError::invalid(format!("backbone.pretrained: {e}")))?;
+        tracing::info!(
+            "backbone initialised from {} ({} tensors)",
+            p.display(),
+            r.matched.len()
+        );
+    } else if cfg.model.backbone.pretrained.is_none() && cfg.model.backbone.frozen_stages >= 0 {
+        tracing::info!(
+            "no backbone.pretrained: frozen_stages = {} is not applied (the stem trains)",
+            cfg.model.backbone.frozen_stages
+        );
+    }
     let trainee = DetectorTrainee::new(det, opts.seed);
     let loader = Arc::new(SampleLoader::new(
         Arc::clone(&train_ds),
         cfg.augmentation,
         cfg.model.clone(),
     ));
+    if cfg.model.lifting.camera_norm == CameraNorm::Frozen && run.init_from.is_none() && !run.resume
+    {
+        let seed0 = crate::loader::epoch_seed(opts.seed, 0);
+        loader.set_camera_norm_stats(&varmap, CAMERA_NORM_SAMPLES, seed0)?;
+    }
     let spec = run_spec(run, cfg.model_json(), cfg.raw.clone());
     let val_limit = cfg.data.val_limit;
     let batch = opts.batch_size;
@@ -244,6 +265,24 @@ pub fn train_config(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
         validate_detector(&m.detector(), ds, &eval_cfg, batch, val_limit, epoch, step)
     };
     train(&trainee, &varmap, loader, &opts, &spec, validate)
+}
+
+/// Training samples whose camera vectors set a frozen camera normalisation.
+const CAMERA_NORM_SAMPLES: usize = 256;
+
+/// The training split's spec; with the lifting supervised (`loss.depth_weight` or
+/// `loss.height_weight` > 0) and no `depth_points` source named, the frames' depth maps or
+/// LiDAR clouds (`auto`).
+pub(crate) fn supervised_spec(cfg: &TrainConfig) -> DatasetSpec {
+    let mut spec = cfg.data.train.clone();
+    let l = &cfg.model.loss;
+    if (l.depth_weight > 0.0 || l.height_weight > 0.0) && spec.depth_points == DepthSource::None {
+        tracing::info!(
+            "lifting supervision on: reading each training frame's depth map or LiDAR cloud"
+        );
+        spec.depth_points = DepthSource::Auto;
+    }
+    spec
 }
 
 /// The optimisation settings of a run: the config's, with the run's step budget.
@@ -358,6 +397,8 @@ pub struct EvalRun {
     pub limit: Option<usize>,
     pub batch_size: Option<usize>,
     pub progress: bool,
+    /// Re-estimate the BatchNorm statistics over this many training batches first (0 = no).
+    pub recalibrate_bn: usize,
 }
 
 /// `cobev eval --checkpoint`: inference over a split, KITTI predictions under
@@ -368,7 +409,10 @@ pub fn eval_checkpoint(cfg: &TrainConfig, ckpt: &Path, run: &EvalRun) -> Result<
         return crate::distill::eval_teacher_checkpoint(cfg, ckpt, run);
     }
     configure_threads(cfg.threads);
-    let (_vm, det, _) = from_checkpoint(ckpt, &cfg.model)?;
+    let (_vm, det, state) = from_checkpoint(ckpt, &cfg.model)?;
+    if run.recalibrate_bn > 0 {
+        recalibrate_bn(cfg, &det, run.recalibrate_bn, state.seed)?;
+    }
     let ds = open_split(cfg, &run.split)?;
     check_files(&ds)?;
     let eval_cfg = eval_config(cfg)?;
@@ -379,6 +423,56 @@ pub fn eval_checkpoint(cfg: &TrainConfig, ckpt: &Path, run: &EvalRun) -> Result<
         run.batch_size.unwrap_or(cfg.train.batch_size),
     );
     evaluate_split(&ds, &p, &eval_cfg, run)
+}
+
+/// `cobev ceiling`: the geometric ceiling of `model` (default: the training config's) on a
+/// split of the config's data, evaluated with its protocol (`ceiling` module docs).
+pub fn ceiling(
+    cfg: &TrainConfig,
+    model: Option<&cobev_model::config::DetectorConfig>,
+    snap_bev: bool,
+    run: &EvalRun,
+) -> Result<(EvalOutcome, crate::ceiling::CeilingCounts)> {
+    configure_threads(cfg.threads);
+    let model = model.unwrap_or(&cfg.model);
+    let ds = open_split(cfg, &run.split)?;
+    check_files(&ds)?;
+    let eval_cfg = eval_config(cfg)?;
+    let oracle = crate::ceiling::GeometricOracle::new(
+        model,
+        ds.options().classes.clone(),
+        eval_cfg.protocol,
+        snap_bev,
+    )?;
+    let out = evaluate_split(&ds, &oracle, &eval_cfg, run)?;
+    Ok((out, oracle.counts()))
+}
+
+/// Re-estimates the detector's BatchNorm statistics over `batches` training batches of the
+/// config's augmentation, spread over the split (a fixed, seeded draw: the same every time).
+pub fn recalibrate_bn(
+    cfg: &TrainConfig,
+    det: &cobev_model::detector::Detector,
+    batches: usize,
+    seed: u64,
+) -> Result<usize> {
+    use crate::train::BatchLoader;
+    let ds = Arc::new(cfg.data.train.open()?);
+    let b = cfg.train.batch_size.min(ds.len()).max(1);
+    let loader = SampleLoader::new(Arc::clone(&ds), cfg.augmentation, cfg.model.clone());
+    let order = crate::loader::epoch_order(ds.len(), seed ^ 0xB4, 0, true);
+    let eseed = crate::loader::epoch_seed(seed ^ 0xB4, 0);
+    let chunks: Vec<Vec<usize>> = order.chunks(b).take(batches).map(|c| c.to_vec()).collect();
+    let n = det.recalibrate_batch_norm(chunks.iter().map(|c| {
+        loader
+            .load(c, eseed)
+            .map_err(|e| candle_core::Error::Msg(e.to_string()))
+    }))?;
+    tracing::info!(
+        batches = n,
+        "BatchNorm statistics re-estimated on the training split"
+    );
+    Ok(n)
 }
 
 /// The part of `cobev eval --checkpoint` after the model is loaded, for any predictor (the

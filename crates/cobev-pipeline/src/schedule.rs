@@ -31,6 +31,10 @@ pub struct MultiStepLr {
     /// 0-based epochs at whose start the rate is multiplied by `gamma` (PyTorch's
     /// `MultiStepLR` milestones; the reference: [19, 23] for R50, [50, 120] for R101).
     pub milestones: Vec<usize>,
+    /// Optimizer steps (0-based, over the whole run) at which the rate is also multiplied by
+    /// `gamma`: for budgeted runs shorter than a few epochs.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub milestone_steps: Vec<u64>,
     pub gamma: f64,
     pub warmup: Option<Warmup>,
 }
@@ -40,6 +44,7 @@ impl Default for MultiStepLr {
     fn default() -> Self {
         MultiStepLr {
             milestones: vec![19, 23],
+            milestone_steps: Vec::new(),
             gamma: 0.1,
             warmup: None,
         }
@@ -52,6 +57,12 @@ impl MultiStepLr {
             return Err(format!(
                 "`milestones` = {:?}: expected strictly increasing epochs",
                 self.milestones
+            ));
+        }
+        if self.milestone_steps.windows(2).any(|w| w[0] >= w[1]) {
+            return Err(format!(
+                "`milestone_steps` = {:?}: expected strictly increasing steps",
+                self.milestone_steps
             ));
         }
         if !(self.gamma.is_finite() && self.gamma > 0.0 && self.gamma <= 1.0) {
@@ -74,7 +85,8 @@ impl MultiStepLr {
     /// The rate for the optimizer step `step` (0-based, counted over the whole run) taken
     /// during epoch `epoch` (0-based).
     pub fn lr(&self, base_lr: f64, epoch: usize, step: u64) -> f64 {
-        let decays = self.milestones.iter().filter(|&&m| m <= epoch).count();
+        let decays = self.milestones.iter().filter(|&&m| m <= epoch).count()
+            + self.milestone_steps.iter().filter(|&&m| m <= step).count();
         let lr = base_lr * self.gamma.powi(decays as i32);
         match self.warmup {
             Some(w) if step < w.steps => {
@@ -89,6 +101,25 @@ impl MultiStepLr {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn step_milestones_decay_at_their_step_whatever_the_epoch() {
+        let s = MultiStepLr {
+            milestones: vec![],
+            milestone_steps: vec![100, 150],
+            gamma: 0.5,
+            warmup: None,
+        };
+        assert_eq!(s.lr(1.0, 0, 99), 1.0);
+        assert_eq!(s.lr(1.0, 0, 100), 0.5);
+        assert_eq!(s.lr(1.0, 3, 149), 0.5);
+        assert_eq!(s.lr(1.0, 3, 150), 0.25);
+        let bad = MultiStepLr {
+            milestone_steps: vec![5, 5],
+            ..s
+        };
+        assert!(bad.validate().unwrap_err().contains("milestone_steps"));
+    }
 
     #[test]
     fn reference_scaling_gives_2e4_for_64_images() {
@@ -112,6 +143,7 @@ mod tests {
     fn warmup_ramps_linearly_then_hands_over() {
         let s = MultiStepLr {
             milestones: vec![],
+            milestone_steps: vec![],
             gamma: 0.1,
             warmup: Some(Warmup {
                 steps: 10,

@@ -20,6 +20,9 @@ pub struct SynthConfig {
     pub image_scale: f64,
     /// Also ray-cast a virtual-LiDAR point cloud per frame (`velodyne/{id}.pcd`).
     pub lidar: bool,
+    /// Also write each frame's exact depth map (`depth/{id}.png`, 16-bit, depth · 256), the
+    /// dense depth/height supervision's source.
+    pub depth: bool,
     /// Every `heterologous_every`-th intersection (indices k−1, 2k−1, …) is held out as the
     /// `heterologous` split; 0 holds out none. 2..=1000 or 0.
     pub heterologous_every: usize,
@@ -41,6 +44,7 @@ impl Default for SynthConfig {
             frames_per_intersection: 15,
             image_scale: 1.0,
             lidar: false,
+            depth: false,
             heterologous_every: 3,
             val_every: 4,
             min_visible_pixels: 1,

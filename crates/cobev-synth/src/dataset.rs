@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use cobev_data::dair::{write_data_info, write_splits, DairFrameFiles, DataInfoRecord, Splits};
+use cobev_data::depth_map::write_depth_png;
 use cobev_data::error::write_atomic;
 use cobev_data::frames::CameraCalib;
 use cobev_data::image_io::{write_rgb_as, Encoding};
@@ -21,7 +22,7 @@ use crate::config::SynthConfig;
 use crate::labels::{label_frame, SynthLabel};
 use crate::lidar::{scan, LidarPattern};
 use crate::objects::{populate, PlacementLimits};
-use crate::render::{render_background, render_frame, Background, Rendered};
+use crate::render::{render_background, render_frame, scene_depth, Background, Rendered};
 use crate::road::RoadLayout;
 use crate::scene::{Lighting, Scene};
 use crate::SynthError;
@@ -96,6 +97,8 @@ pub struct Frame {
     pub labels: Vec<SynthLabel>,
     /// LiDAR returns `[x, y, z, intensity]` (ego frame) when `cfg.lidar`.
     pub points: Option<Vec<[f32; 4]>>,
+    /// Camera depth per pixel (+∞ for sky) when `cfg.depth`.
+    pub depth: Option<Vec<f32>>,
 }
 
 fn make_frame(cfg: &SynthConfig, inter: &Intersection, bg: &Background, j: usize) -> Frame {
@@ -118,6 +121,7 @@ fn make_frame(cfg: &SynthConfig, inter: &Intersection, bg: &Background, j: usize
     let points = cfg
         .lidar
         .then(|| scan(&scene, &LidarPattern::for_camera(&inter.camera), &mut rng));
+    let depth = cfg.depth.then(|| scene_depth(bg, &rendered, &calib));
     Frame {
         id: cfg.frame_id(inter.index, j),
         intersection: inter.index,
@@ -126,6 +130,7 @@ fn make_frame(cfg: &SynthConfig, inter: &Intersection, bg: &Background, j: usize
         rendered,
         labels,
         points,
+        depth,
     }
 }
 
@@ -203,6 +208,14 @@ fn write_frame(root: &Path, cfg: &SynthConfig, f: &Frame) -> Result<Written, Syn
             root.join(format!("velodyne/{}.pcd", f.id)),
             p,
             PcdEncoding::Binary,
+        )?;
+    }
+    if let Some(d) = &f.depth {
+        write_depth_png(
+            root.join(format!("depth/{}.png", f.id)),
+            f.rendered.width(),
+            f.rendered.image.height(),
+            d,
         )?;
     }
     let mut counts: BTreeMap<String, usize> = BTreeMap::new();

@@ -405,6 +405,27 @@ pub fn render_frame(
     }
 }
 
+/// Camera depth (m, along the optical axis) of what every pixel's centre ray sees: the object's
+/// from the z-buffer, else the ground's; +∞ for sky. The `depth/{id}.png` map of
+/// `cobev synth --depth`.
+pub fn scene_depth(bg: &Background, r: &Rendered, calib: &CameraCalib) -> Vec<f32> {
+    let e2c = calib.ego2cam();
+    r.depth
+        .iter()
+        .zip(&r.ids)
+        .zip(&bg.ground)
+        .map(|((&d, &id), g)| {
+            if id != NO_OBJECT {
+                d
+            } else if let Some(g) = g {
+                transform_point(&e2c, g).z as f32
+            } else {
+                f32::INFINITY
+            }
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -107,6 +107,7 @@ fn opts() -> TrainOptions {
             milestones: vec![2],
             gamma: 0.5,
             warmup: None,
+            ..Default::default()
         },
         grad_clip_norm: Some(1.0),
         checkpoint_every_epochs: 1,
