@@ -1,13 +1,13 @@
 //! `cobev eval` and `cobev analyze` through the real binary, on the reference fixtures.
 
-use cobev_data::shared::shared_path;
+use cobev_data::fixtures::fixture_path;
 
 mod common;
 use common::*;
 
 #[test]
 fn eval_prints_the_reference_table_and_writes_json() {
-    let set = shared_path("fixtures/kitti-eval/set_a");
+    let set = fixture_path("reference/kitti-eval/set_a");
     let (pred, gt) = (set.join("pred"), set.join("gt"));
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("eval.json");
@@ -45,7 +45,7 @@ fn eval_prints_the_reference_table_and_writes_json() {
 
 #[test]
 fn bad_inputs_fail_with_the_file_named() {
-    let set = shared_path("fixtures/kitti-eval/set_a");
+    let set = fixture_path("reference/kitti-eval/set_a");
     let dir = tempfile::tempdir().unwrap();
     let pred = dir.path().join("pred");
     std::fs::create_dir_all(&pred).unwrap();
@@ -83,7 +83,7 @@ fn bad_inputs_fail_with_the_file_named() {
 
 #[test]
 fn rope3d_eval_and_analyze_write_their_files() {
-    let set = shared_path("fixtures/rope3d-eval/set_a");
+    let set = fixture_path("reference/rope3d-eval/set_a");
     let dir = tempfile::tempdir().unwrap();
     let (res, m) = (dir.path().join("r.json"), dir.path().join("m.json"));
     let p = |s: &str| set.join(s).to_str().unwrap().to_string();

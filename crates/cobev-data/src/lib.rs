@@ -9,6 +9,7 @@ pub mod augment;
 pub mod classes;
 pub mod dair;
 pub mod error;
+pub mod fixtures;
 pub mod frames;
 pub mod image_io;
 pub mod kitti;
@@ -17,7 +18,6 @@ pub mod pcd;
 pub mod perturb;
 pub mod rope3d;
 pub mod sample;
-pub mod shared;
 pub mod warp;
 
 pub use error::{DataError, Result};

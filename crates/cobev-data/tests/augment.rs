@@ -5,8 +5,8 @@ use cobev_data::augment::{
     aug_rng, AugmentConfig, BdaAugConfig, BdaParams, IdaAugConfig, IdaParams, IdaRandomConfig,
     RngStream,
 };
+use cobev_data::fixtures::fixture_path;
 use cobev_data::frames::{transform_point, wrap_angle, EgoBox, Mat4, Vec3};
-use cobev_data::shared::shared_path;
 use image::{Rgb, RgbImage};
 use nalgebra::Vector2;
 use safetensors::{Dtype, SafeTensors};
@@ -17,7 +17,7 @@ use safetensors::{Dtype, SafeTensors};
 
 /// A float32 4×4 matrix stored as the last two dims of a fixture tensor.
 fn fixture_mat4(case: &str, name: &str) -> Mat4 {
-    let path = shared_path(format!("fixtures/geometry/{case}/inputs.safetensors"));
+    let path = fixture_path(format!("reference/geometry/{case}/inputs.safetensors"));
     let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let st = SafeTensors::deserialize(&bytes).unwrap();
     let t = st.tensor(name).unwrap();

@@ -2,7 +2,7 @@
 //! and the writer reproduces them byte for byte.
 
 use cobev_data::dair::{read_splits, write_splits};
-use cobev_data::shared::shared_path;
+use cobev_data::fixtures::fixture_path;
 
 fn check_ids(ids: &[String]) {
     for id in ids {
@@ -15,7 +15,7 @@ fn check_ids(ids: &[String]) {
 
 #[test]
 fn official_split_sizes_and_ids() {
-    let p = shared_path("real/dair-v2x-i/single-infrastructure-split-data.json");
+    let p = fixture_path("real/dair-v2x-i/single-infrastructure-split-data.json");
     let s = read_splits(&p).unwrap();
     assert_eq!(s.names().collect::<Vec<_>>(), ["train", "val", "test"]);
     let sizes: Vec<usize> = s.splits.iter().map(|(_, v)| v.len()).collect();
@@ -37,7 +37,7 @@ fn official_split_sizes_and_ids() {
 
 #[test]
 fn example_split_parses() {
-    let p = shared_path("real/dair-v2x-i/example-single-infrastructure-split-data.json");
+    let p = fixture_path("real/dair-v2x-i/example-single-infrastructure-split-data.json");
     let s = read_splits(&p).unwrap();
     let sizes: Vec<(&str, usize)> = s
         .splits
@@ -58,7 +58,7 @@ fn writer_reproduces_the_official_bytes() {
         "single-infrastructure-split-data.json",
         "example-single-infrastructure-split-data.json",
     ] {
-        let src = shared_path(format!("real/dair-v2x-i/{name}"));
+        let src = fixture_path(format!("real/dair-v2x-i/{name}"));
         let s = read_splits(&src).unwrap();
         let out = dir.path().join(name);
         write_splits(&out, &s).unwrap();

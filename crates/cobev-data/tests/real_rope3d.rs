@@ -2,16 +2,16 @@
 //! self-consistent: the denorm gives a 7 m camera, the labelled boxes stand on the plane, their
 //! projections reproduce the labelled 2D boxes, and the extrinsics yaml agrees with the denorm.
 
+use cobev_data::fixtures::fixture_path;
 use cobev_data::frames::{image_extent, transform_point, Vec3};
 use cobev_data::rope3d::{Rope3dDataset, Rope3dProtocol, Rope3dSplit};
 use cobev_data::sample::{DatasetFormat, DatasetSpec};
-use cobev_data::shared::shared_path;
 use std::collections::BTreeMap;
 
 const TOKEN: &str = "148711_yz2n151d20211124air_420_1637216135_1637217683_60_obstacle";
 
 fn demo() -> Rope3dDataset {
-    Rope3dDataset::open(shared_path("real/rope3d-demo")).unwrap()
+    Rope3dDataset::open(fixture_path("real/rope3d-demo")).unwrap()
 }
 
 fn iou(a: [f64; 4], b: [f64; 4]) -> f64 {
@@ -167,7 +167,7 @@ fn extrinsics_agree_with_the_denorm() {
 fn sample_of_the_demo_frame() {
     let mut spec = DatasetSpec::new(
         DatasetFormat::Rope3d,
-        shared_path("real/rope3d-demo"),
+        fixture_path("real/rope3d-demo"),
         "all",
     );
     spec.class_map = Some("rope3d-train".into());

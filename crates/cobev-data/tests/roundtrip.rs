@@ -473,7 +473,7 @@ fn rope3d_demo_exports_to_a_kitti_layout() {
     use cobev_data::sample::ClassList;
 
     let token = "148711_yz2n151d20211124air_420_1637216135_1637217683_60_obstacle";
-    let ds = Rope3dDataset::open(cobev_data::shared::shared_path("real/rope3d-demo")).unwrap();
+    let ds = Rope3dDataset::open(cobev_data::fixtures::fixture_path("real/rope3d-demo")).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let map = ClassMap::preset("rope3d-kitti").unwrap();
     export_rope3d_frame(&ds, token, "000000", dir.path(), &map).unwrap();

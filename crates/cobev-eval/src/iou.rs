@@ -3,7 +3,7 @@
 //!
 //! The rotated intersection is exact convex-polygon clipping (Sutherland–Hodgman), not the
 //! reference's float32 CUDA kernel, which returns wrong values for exactly coincident
-//! footprints (see `shared/fixtures/kitti-eval/README.md`). Clipping is done in coordinates
+//! footprints (see `tests/fixtures/reference/kitti-eval/README.md`). Clipping is done in coordinates
 //! relative to the first box's centre so boxes 100 m away lose no precision, and the result is
 //! clamped to `[0, min(area_a, area_b)]`; identical boxes give exactly their area, touching
 //! boxes (a shared edge) give 0 up to rounding, degenerate boxes (zero length or width) give 0.

@@ -3,7 +3,7 @@
 //! benchmarks) computes it: `clean_data`, the two matching passes of
 //! `compute_statistics_jit`, `get_thresholds`, the 41-point precision curve and R40/R11.
 //!
-//! What is replicated (each is tested against `shared/fixtures/kitti-eval`):
+//! What is replicated (each is tested against `tests/fixtures/reference/kitti-eval`):
 //! * difficulty flags: a GT of the class is ignored when occluded > max, truncated > max or
 //!   2D height ≤ min; neighbour types (Van for Car, Person_sitting for Pedestrian) are
 //!   ignored; a detection shorter than the min height is ignored **whatever its class**, and

@@ -1,11 +1,11 @@
-//! Parity with the reference `kitti_eval` on `shared/fixtures/kitti-eval/<set>`: every AP (R40
+//! Parity with the reference `kitti_eval` on `tests/fixtures/reference/kitti-eval/<set>`: every AP (R40
 //! and R11; bbox, bev, 3d, aos; all classes, difficulties, strict and loose), the `counts`
 //! block, the Overall means, `ret_dict`, the printed table, the 41-point curves and the
 //! per-pair overlaps of `iou_pairs.json`.
 
 use std::path::{Path, PathBuf};
 
-use cobev_data::shared::shared_path;
+use cobev_data::fixtures::fixture_path;
 use cobev_eval::config::IdsFrom;
 use cobev_eval::kitti_ap::prepare_frames;
 use cobev_eval::{
@@ -15,7 +15,7 @@ use serde_json::Value;
 
 /// Every set of the fixture folder (set_a, and edge sets if present).
 fn sets() -> Vec<PathBuf> {
-    let dir = shared_path("fixtures/kitti-eval");
+    let dir = fixture_path("reference/kitti-eval");
     let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
         .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
         .filter_map(|e| e.ok().map(|e| e.path()))

@@ -1,10 +1,10 @@
-//! Parity with the official Rope3D similarity tool on `shared/fixtures/rope3d-eval/set_a`:
+//! Parity with the official Rope3D similarity tool on `tests/fixtures/reference/rope3d-eval/set_a`:
 //! ACS, AOS, AAS, AGD, S, AGD4 (mean, Q90, Q99), matched counts, the per-distance table and
 //! every match of `matches.json`.
 
 use std::path::PathBuf;
 
-use cobev_data::shared::shared_path;
+use cobev_data::fixtures::fixture_path;
 use cobev_eval::config::{IdsFrom, Rope3dConfig};
 use cobev_eval::labels::{load_folders, FolderSpec};
 use cobev_eval::rope3d::evaluate_similarity;
@@ -12,7 +12,7 @@ use cobev_eval::{evaluate, EvalConfig};
 use serde_json::Value;
 
 fn set_dir() -> PathBuf {
-    shared_path("fixtures/rope3d-eval/set_a")
+    fixture_path("reference/rope3d-eval/set_a")
 }
 
 fn frames() -> Vec<cobev_eval::FrameLabels> {

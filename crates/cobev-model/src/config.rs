@@ -57,7 +57,8 @@ impl ConfigError {
 }
 
 /// Where the paper and the reference code differ, which one a component follows. The paper is
-/// the default; the reference variant exists for parity with `shared/fixtures` and weights.
+/// the default; the reference variant exists for parity with `tests/fixtures/reference` and
+/// weights.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum Convention {

@@ -3,13 +3,13 @@
 //! offsets, and finite-difference gradient checks in f64.
 
 use candle_core::{DType, Device, Tensor, Var};
-use cobev_data::shared::shared_path;
+use cobev_data::fixtures::fixture_path;
 use cobev_ops::dcn::{deform_conv2d, DeformConv2dConfig};
 use cobev_ops::gradcheck::{check_gradients, seeded_randn, seeded_uniform, GradCheckConfig};
 use std::collections::HashMap;
 
 fn load(rel: &str) -> HashMap<String, Tensor> {
-    candle_core::safetensors::load(shared_path(rel), &Device::Cpu).unwrap()
+    candle_core::safetensors::load(fixture_path(rel), &Device::Cpu).unwrap()
 }
 
 /// (max |a − b|, max |a − b| / max |b|).
@@ -60,9 +60,9 @@ fn conv_offset(x: &Tensor, w: &Tensor, b: &Tensor) -> Tensor {
 
 #[test]
 fn fixture_forward_and_functional_gradients() {
-    let w = load("fixtures/dcn/weights.safetensors");
-    let i = load("fixtures/dcn/inputs.safetensors");
-    let o = load("fixtures/dcn/outputs.safetensors");
+    let w = load("reference/dcn/weights.safetensors");
+    let i = load("reference/dcn/inputs.safetensors");
+    let o = load("reference/dcn/outputs.safetensors");
     let x = &i["x"];
     let offset = conv_offset(x, &w["conv_offset.weight"], &w["conv_offset.bias"]);
     assert_close("offset", &offset, &o["offset"], 1e-5);
@@ -107,9 +107,9 @@ fn fixture_forward_and_functional_gradients() {
 
 #[test]
 fn fixture_module_gradients_through_conv_offset() {
-    let w = load("fixtures/dcn/weights.safetensors");
-    let i = load("fixtures/dcn/inputs.safetensors");
-    let o = load("fixtures/dcn/outputs.safetensors");
+    let w = load("reference/dcn/weights.safetensors");
+    let i = load("reference/dcn/inputs.safetensors");
+    let o = load("reference/dcn/outputs.safetensors");
     let xv = Var::from_tensor(&i["x"]).unwrap();
     let wv = Var::from_tensor(&w["weight"]).unwrap();
     let owv = Var::from_tensor(&w["conv_offset.weight"]).unwrap();

@@ -2,14 +2,14 @@
 //! tie rule, and finite-difference gradient checks in f64 (candle's own max_pool2d fails them).
 
 use candle_core::{DType, Device, Tensor, Var};
-use cobev_data::shared::shared_path;
+use cobev_data::fixtures::fixture_path;
 use cobev_ops::gradcheck::{check_gradients, seeded_randn, GradCheckConfig};
 use cobev_ops::maxpool::{max_pool2d, MaxPool2dConfig};
 
 #[test]
 fn resnet_stem_pool_matches_torchvision() {
     let o = candle_core::safetensors::load(
-        shared_path("fixtures/resnet/outputs.safetensors"),
+        fixture_path("reference/resnet/outputs.safetensors"),
         &Device::Cpu,
     )
     .unwrap();

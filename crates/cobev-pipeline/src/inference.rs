@@ -341,7 +341,7 @@ mod tests {
     fn real_rope3d_frame_ground_truth_and_rope_score() {
         use cobev_data::rope3d::Rope3dDataset;
         use cobev_data::sample::{DatasetSpec, Source};
-        let root = cobev_data::shared::shared_path("real/rope3d-demo");
+        let root = cobev_data::fixtures::fixture_path("real/rope3d-demo");
         let d = Rope3dDataset::open(&root).unwrap();
         let token = d.tokens()[0].clone();
         // rope2kitti: car → Car; cyclist, motorcyclist, tricyclist → Cyclist; pedestrian;

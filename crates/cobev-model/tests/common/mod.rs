@@ -1,14 +1,14 @@
-//! Loading the reference fixtures (`shared/fixtures`, see its README) for the parity tests.
+//! Loading the reference fixtures (`tests/fixtures/reference`, see its README) for the parity tests.
 #![allow(dead_code)]
 
 use std::collections::HashMap;
 use std::path::PathBuf;
 
 use candle_core::{DType, Device, Tensor};
-use cobev_data::shared::shared_path;
+use cobev_data::fixtures::fixture_path;
 
 pub fn fixture(rel: &str) -> PathBuf {
-    shared_path(format!("fixtures/{rel}"))
+    fixture_path(format!("reference/{rel}"))
 }
 
 pub fn load(rel: &str) -> HashMap<String, Tensor> {
