@@ -285,6 +285,42 @@ impl DataInfoRecord {
             .unwrap_or(&self.image_path)
     }
 
+    /// Every path must resolve inside the dataset root (see data-specs/README.md, input policy):
+    /// an absolute path or one whose `..` climbs out of the root is an error naming the field.
+    fn check_paths(&self, at: At) -> Result<()> {
+        let fields = [
+            ("image_path", Some(&self.image_path)),
+            ("pointcloud_path", self.pointcloud_path.as_ref()),
+            (
+                "label_virtuallidar_path",
+                self.label_virtuallidar_path.as_ref(),
+            ),
+            ("label_camera_path", self.label_camera_path.as_ref()),
+            (
+                "calib_virtuallidar_to_camera_path",
+                self.calib_virtuallidar_to_camera_path.as_ref(),
+            ),
+            (
+                "calib_camera_intrinsic_path",
+                self.calib_camera_intrinsic_path.as_ref(),
+            ),
+        ];
+        for (field, p) in fields {
+            if let Some(p) = p {
+                if !stays_inside(p) {
+                    return Err(at.err(
+                        field,
+                        format!(
+                            "`{p}` resolves outside the dataset root; paths must be relative \
+                             and stay inside it"
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
     fn from_json(v: &Value, at: At) -> Result<Self> {
         let m = at.obj(v, "record")?;
         let opt = |keys: &[&str]| -> Result<Option<String>> {
@@ -368,9 +404,30 @@ pub fn read_data_info(path: impl AsRef<Path>) -> Result<Vec<DataInfoRecord>> {
         .enumerate()
         .map(|(i, r)| {
             let ctx = format!("record {i}");
-            DataInfoRecord::from_json(r, At { path, ctx: &ctx })
+            let at = At { path, ctx: &ctx };
+            let rec = DataInfoRecord::from_json(r, at)?;
+            rec.check_paths(at)?;
+            Ok(rec)
         })
         .collect()
+}
+
+/// Whether a path of `data_info.json` stays inside the dataset root: relative, and no `..`
+/// climbs above the root (checked lexically; symlinks inside the root are the user's choice).
+fn stays_inside(rel: &str) -> bool {
+    let mut depth = 0usize;
+    for c in Path::new(rel).components() {
+        match c {
+            std::path::Component::Normal(_) => depth += 1,
+            std::path::Component::CurDir => {}
+            std::path::Component::ParentDir => match depth.checked_sub(1) {
+                Some(d) => depth = d,
+                None => return false,
+            },
+            std::path::Component::RootDir | std::path::Component::Prefix(_) => return false,
+        }
+    }
+    true
 }
 
 struct Seq<I>(I);
@@ -429,9 +486,7 @@ pub fn read_intrinsic(path: impl AsRef<Path>) -> Result<CameraIntrinsic> {
         return Err(at.err("cam_K", format!("needs 9 numbers, found {}", k.len())));
     }
     let cam_k = Matrix3::from_row_slice(&k);
-    if cam_k[(0, 0)] <= 0.0 || cam_k[(1, 1)] <= 0.0 || cam_k[(2, 2)] == 0.0 {
-        return Err(at.err("cam_K", "fx and fy must be > 0 and K[2][2] ≠ 0"));
-    }
+    crate::policy::check_intrinsics(&cam_k, None).map_err(|e| at.err("cam_K", e))?;
     let cam_d = match m.get("cam_D") {
         None | Some(Value::Null) => Vec::new(),
         Some(d) => at.nums(d, "cam_D")?,
@@ -647,7 +702,7 @@ impl DairObject {
         let sub = |o: &Map<String, Value>, parent: &str, k: &str| {
             at.num_key(o, k, &format!("{parent}.{k}"))
         };
-        Ok(DairObject {
+        let obj = DairObject {
             kind: at.string(m, "type")?,
             truncated_state: at.state(m, "truncated_state")?,
             occluded_state: at.state(m, "occluded_state")?,
@@ -668,7 +723,34 @@ impl DairObject {
             ),
             rotation: at.num_key(m, "rotation", "rotation")?,
             extra: extras(m, &OBJECT_KEYS),
+        };
+        let o = &obj;
+        crate::policy::check_box(
+            [
+                ("3d_dimensions.h", o.h),
+                ("3d_dimensions.w", o.w),
+                ("3d_dimensions.l", o.l),
+            ],
+            [
+                ("3d_location.x", o.location.x),
+                ("3d_location.y", o.location.y),
+                ("3d_location.z", o.location.z),
+            ],
+            &[("rotation", o.rotation), ("alpha", o.alpha)],
+        )
+        .and_then(|()| {
+            crate::policy::check_pixels(&[
+                ("2d_box.xmin", o.bbox[0]),
+                ("2d_box.ymin", o.bbox[1]),
+                ("2d_box.xmax", o.bbox[2]),
+                ("2d_box.ymax", o.bbox[3]),
+            ])
         })
+        .map_err(|e| {
+            let e = e.strip_prefix("field ").unwrap_or(&e).to_string();
+            DataError::invalid(at.path, format!("{}: field {e}", at.ctx))
+        })?;
+        Ok(obj)
     }
 
     fn to_ordered(&self) -> Ordered<'_> {
@@ -803,10 +885,26 @@ impl Serialize for Splits {
     }
 }
 
-/// Reads a split file. Ids must be strings.
+/// Reads a split file. Ids must be strings, unique within a split (a duplicate is an error
+/// naming both positions).
 pub fn read_splits(path: impl AsRef<Path>) -> Result<Splits> {
     let path = path.as_ref();
-    serde_json::from_str(&read_text(path)?).map_err(|e| json_err(path, e))
+    let s: Splits = serde_json::from_str(&read_text(path)?).map_err(|e| json_err(path, e))?;
+    for (name, ids) in &s.splits {
+        let mut seen: HashMap<&str, usize> = HashMap::with_capacity(ids.len());
+        for (i, id) in ids.iter().enumerate() {
+            if let Some(first) = seen.insert(id.as_str(), i) {
+                return Err(DataError::invalid(
+                    path,
+                    format!(
+                        "split `{name}`: frame `{id}` is listed twice (entries {first} and {i}, \
+                         0-based); ids must be unique"
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(s)
 }
 
 /// Writes a split file atomically, byte-compatible with the official one (Python style).
@@ -950,10 +1048,23 @@ impl DairDataset {
     /// a missing image is an error; callers without images use [`Self::calib_with_image_size`].
     pub fn calib(&self, id: &str) -> Result<CameraCalib> {
         let size = image_io::image_size(self.image_path(id)?)?;
-        self.calib_with_image_size(id, size)
+        self.calib_for_image(id, size)
     }
 
-    /// [`Self::calib`] with a known image size (no image access).
+    /// [`Self::calib_with_image_size`] for the frame's real image size: the principal point
+    /// must fit that image (input policy), e.g. a 1920×1080 K with a 192×108 image is an error
+    /// naming the intrinsics file.
+    pub fn calib_for_image(&self, id: &str, image_size: (u32, u32)) -> Result<CameraCalib> {
+        let c = self.calib_with_image_size(id, image_size)?;
+        crate::policy::check_intrinsics(&c.k, Some(image_size)).map_err(|e| {
+            let path = self.intrinsic_path(id).unwrap_or_default();
+            DataError::invalid(path, format!("field `cam_K`: {e}"))
+        })?;
+        Ok(c)
+    }
+
+    /// [`Self::calib`] with a given image size (no image access; the size is not checked
+    /// against K, callers may pass a placeholder).
     pub fn calib_with_image_size(&self, id: &str, image_size: (u32, u32)) -> Result<CameraCalib> {
         Ok(CameraCalib {
             k: self.intrinsic(id)?.cam_k,

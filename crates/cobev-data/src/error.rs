@@ -1,7 +1,9 @@
 //! One error type for every reader and writer of the crate. Each variant names the file, and
 //! parse errors also name the 1-based line, so a user can open the offending row directly.
 
+use std::io::Read as _;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {
@@ -59,10 +61,104 @@ impl DataError {
     }
 }
 
-/// Reads a whole text file, mapping the I/O error to one that names the file.
+/// Default cap of [`read_text`]: label, calibration, JSON, YAML and config files (64 MiB; the
+/// largest real one, a DAIR split JSON, is about 100 KB).
+pub const DEFAULT_MAX_TEXT_BYTES: u64 = 64 << 20;
+/// Default cap of [`read_bytes`]: images, point clouds and other binary files read whole
+/// (256 MiB; a 1920×1080 PNG is a few MB, a DAIR-V2X-I PCD about 2 MB).
+pub const DEFAULT_MAX_BINARY_BYTES: u64 = 256 << 20;
+
+static MAX_TEXT_BYTES: AtomicU64 = AtomicU64::new(DEFAULT_MAX_TEXT_BYTES);
+static MAX_BINARY_BYTES: AtomicU64 = AtomicU64::new(DEFAULT_MAX_BINARY_BYTES);
+
+/// The size caps of files read whole, process-wide. A file over its cap is an error naming it,
+/// its size and the cap, never an out-of-memory abort (`/dev/zero` included).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ReadLimits {
+    /// Cap of text files ([`read_text`]), bytes.
+    pub max_text_bytes: u64,
+    /// Cap of binary files ([`read_bytes`]: images, point clouds), bytes.
+    pub max_binary_bytes: u64,
+}
+
+impl Default for ReadLimits {
+    fn default() -> Self {
+        ReadLimits {
+            max_text_bytes: DEFAULT_MAX_TEXT_BYTES,
+            max_binary_bytes: DEFAULT_MAX_BINARY_BYTES,
+        }
+    }
+}
+
+impl ReadLimits {
+    /// The caps in force.
+    pub fn current() -> ReadLimits {
+        ReadLimits {
+            max_text_bytes: MAX_TEXT_BYTES.load(Ordering::Relaxed),
+            max_binary_bytes: MAX_BINARY_BYTES.load(Ordering::Relaxed),
+        }
+    }
+
+    /// Makes these caps the process-wide ones (e.g. a tool reading unusually large files).
+    pub fn install(self) {
+        MAX_TEXT_BYTES.store(self.max_text_bytes, Ordering::Relaxed);
+        MAX_BINARY_BYTES.store(self.max_binary_bytes, Ordering::Relaxed);
+    }
+}
+
+/// Reads at most `cap` bytes of a file; a larger file (by its metadata, or by what a device or
+/// pipe actually delivers) is an error naming the file, the size and the cap.
+pub fn read_capped(path: impl AsRef<Path>, cap: u64) -> Result<Vec<u8>> {
+    let path = path.as_ref();
+    let file = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
+    let meta = file.metadata().map_err(|e| DataError::io(path, e))?;
+    if meta.is_dir() {
+        return Err(DataError::invalid(path, "is a folder, expected a file"));
+    }
+    let too_big = |size: String| {
+        DataError::invalid(
+            path,
+            format!("file is {size} bytes, over the {cap}-byte cap on files read whole"),
+        )
+    };
+    if meta.is_file() && meta.len() > cap {
+        return Err(too_big(meta.len().to_string()));
+    }
+    let mut bytes = Vec::new();
+    if meta.is_file() {
+        // The file may still grow between the check and the read: `take` bounds it anyway.
+        bytes.try_reserve_exact(meta.len() as usize).map_err(|e| {
+            DataError::invalid(path, format!("cannot allocate {} bytes: {e}", meta.len()))
+        })?;
+    }
+    file.take(cap.saturating_add(1))
+        .read_to_end(&mut bytes)
+        .map_err(|e| DataError::io(path, e))?;
+    if bytes.len() as u64 > cap {
+        return Err(too_big(format!("more than {cap}")));
+    }
+    Ok(bytes)
+}
+
+/// Reads a whole binary file (image, point cloud) under the binary cap ([`ReadLimits`]).
+pub fn read_bytes(path: impl AsRef<Path>) -> Result<Vec<u8>> {
+    read_capped(path, ReadLimits::current().max_binary_bytes)
+}
+
+/// Reads a whole UTF-8 text file under the text cap ([`ReadLimits`]), mapping every failure to
+/// an error that names the file.
 pub fn read_text(path: impl AsRef<Path>) -> Result<String> {
     let path = path.as_ref();
-    std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))
+    let bytes = read_capped(path, ReadLimits::current().max_text_bytes)?;
+    String::from_utf8(bytes).map_err(|e| {
+        DataError::invalid(
+            path,
+            format!(
+                "not UTF-8 text (invalid byte at offset {})",
+                e.utf8_error().valid_up_to()
+            ),
+        )
+    })
 }
 
 /// Writes a file atomically: the content goes to a sibling temporary file that is renamed over

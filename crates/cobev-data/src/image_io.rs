@@ -7,7 +7,7 @@ use std::path::Path;
 
 use image::{ImageFormat, ImageReader, RgbImage};
 
-use crate::error::{write_atomic, DataError, Result};
+use crate::error::{read_bytes, write_atomic, DataError, Result};
 
 fn reader(path: &Path) -> Result<ImageReader<std::io::BufReader<std::fs::File>>> {
     ImageReader::open(path)
@@ -26,7 +26,7 @@ fn unknown_format(path: &Path) -> DataError {
 /// Decodes an image file to 8-bit RGB (grey, alpha and 16-bit images are converted).
 pub fn read_rgb(path: impl AsRef<Path>) -> Result<RgbImage> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+    let bytes = read_bytes(path)?;
     decode_rgb(&bytes, path)
 }
 

@@ -122,7 +122,7 @@ pub fn parse_labels(text: &str, path: &Path) -> Result<Vec<KittiObject>> {
         } else {
             None
         };
-        out.push(KittiObject {
+        let o = KittiObject {
             kind: toks[0].to_string(),
             truncated: f(1, "truncated")?,
             occluded: occluded_f as i32,
@@ -134,9 +134,47 @@ pub fn parse_labels(text: &str, path: &Path) -> Result<Vec<KittiObject>> {
             location: [f(11, "x")?, f(12, "y")?, f(13, "z")?],
             rotation_y: f(14, "ry")?,
             score,
-        });
+        };
+        check_object(&o).map_err(|e| DataError::parse(path, line, e))?;
+        out.push(o);
     }
     Ok(out)
+}
+
+impl KittiObject {
+    /// KITTI's placeholder of rows without a 3D box (DontCare): h w l = −1 and x y z = −1000.
+    pub fn is_placeholder_3d(&self) -> bool {
+        self.h == -1.0 && self.w == -1.0 && self.l == -1.0 && self.location == [-1000.0; 3]
+    }
+}
+
+/// The input policy of a label row (data-specs/README.md): plausible dimensions, location,
+/// angles and 2D box; the placeholder 3D fields of DontCare rows are accepted as written.
+fn check_object(o: &KittiObject) -> std::result::Result<(), String> {
+    if !o.is_placeholder_3d() {
+        let dims = if o.score.is_some() {
+            crate::policy::PRED_DIM_RANGE_M
+        } else {
+            crate::policy::BOX_DIM_RANGE_M
+        };
+        crate::policy::check_box_in(
+            dims,
+            [("h", o.h), ("w", o.w), ("l", o.l)],
+            [
+                ("x", o.location[0]),
+                ("y", o.location[1]),
+                ("z", o.location[2]),
+            ],
+            &[],
+        )?;
+    }
+    crate::policy::check_angles(&[("alpha", o.alpha), ("ry", o.rotation_y)])?;
+    crate::policy::check_pixels(&[
+        ("x1", o.bbox[0]),
+        ("y1", o.bbox[1]),
+        ("x2", o.bbox[2]),
+        ("y2", o.bbox[3]),
+    ])
 }
 
 /// Reads a label file.
@@ -240,7 +278,13 @@ pub fn parse_calib(text: &str, path: &Path) -> Result<KittiCalib> {
             "P0" | "P1" | "P2" | "P3" => {
                 need(12)?;
                 let idx = (key.as_bytes()[1] - b'0') as usize;
-                c.p[idx] = Some(mat3x4(&vals));
+                let m = mat3x4(&vals);
+                if idx == 2 {
+                    // K = P2[:, :3] is what every tool uses: it must be a usable camera.
+                    crate::policy::check_intrinsics(&m.fixed_view::<3, 3>(0, 0).into_owned(), None)
+                        .map_err(|e| DataError::parse(path, line, format!("`P2`: {e}")))?;
+                }
+                c.p[idx] = Some(m);
             }
             "R0_rect" | "R_rect" => {
                 need(9)?;

@@ -208,14 +208,23 @@ impl KittiLayout {
     /// The camera with the image size read from the image header.
     pub fn calib(&self, id: &str) -> Result<CameraCalib> {
         let size = image_io::image_size(self.image_path(id))?;
-        self.calib_with_image_size(id, size)
+        self.calib_for_image(id, size)
+    }
+
+    /// [`Self::calib_with_image_size`] for the frame's real image size: the principal point
+    /// must fit that image (input policy); the error names the calib file.
+    pub fn calib_for_image(&self, id: &str, size: (u32, u32)) -> Result<CameraCalib> {
+        let c = self.calib_with_image_size(id, size)?;
+        crate::policy::check_intrinsics(&c.k, Some(size))
+            .map_err(|e| DataError::invalid(self.calib_path(id), format!("`P2`: {e}")))?;
+        Ok(c)
     }
 
     /// Loads a sample; points from `velodyne/{id}.bin` when asked for and present (they are in
     /// the frame `Tr_velo_to_cam` maps from, i.e. ego).
     pub fn sample(&self, id: &str, classes: &ClassList, load_points: bool) -> Result<Sample> {
         let image = image_io::read_rgb(self.image_path(id))?;
-        let calib = self.calib_with_image_size(id, image.dimensions())?;
+        let calib = self.calib_for_image(id, image.dimensions())?;
         let ground = self.denorm(id)?.unwrap_or_else(|| calib.ground());
         let objects = self
             .labels(id)?
@@ -285,7 +294,7 @@ pub fn export_dair_frame(
     let src = ds.image_path(id)?;
     let calib = ds.calib(id)?;
     let ext = src.extension().and_then(|e| e.to_str()).unwrap_or("jpg");
-    let bytes = std::fs::read(&src).map_err(|e| DataError::io(&src, e))?;
+    let bytes = crate::error::read_bytes(&src)?;
     write_atomic(
         out.join("training/image_2").join(format!("{id}.{ext}")),
         &bytes,

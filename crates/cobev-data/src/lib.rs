@@ -16,6 +16,7 @@ pub mod kitti;
 pub mod kitti_layout;
 pub mod pcd;
 pub mod perturb;
+pub mod policy;
 pub mod rope3d;
 pub mod sample;
 pub mod warp;

@@ -10,7 +10,7 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use crate::error::{write_atomic, DataError, Result};
+use crate::error::{read_bytes, write_atomic, DataError, Result};
 
 /// One point: x, y, z, intensity.
 pub type Point = [f32; 4];
@@ -96,6 +96,10 @@ pub struct PcdHeader {
     pub data: PcdData,
     scalars: Vec<Scalar>,
 }
+
+/// Largest point a header may declare (all fields with their COUNTs), bytes. Real clouds have
+/// 16–48; the bound keeps every per-point table small whatever the header says.
+pub const MAX_POINT_BYTES: usize = 1 << 16;
 
 impl PcdHeader {
     /// Bytes per point in the binary layout.
@@ -192,6 +196,9 @@ fn parse_header(bytes: &[u8], path: &Path) -> Result<(PcdHeader, usize)> {
                 let sizes = sizes.ok_or_else(|| bad("no SIZE line".into()))?;
                 let types = types.ok_or_else(|| bad("no TYPE line".into()))?;
                 let counts = counts.unwrap_or_else(|| vec![1; n]);
+                if let Some((f, c)) = fields.iter().zip(&counts).find(|(_, &c)| c == 0) {
+                    return Err(bad(format!("field `{f}`: COUNT {c} (must be at least 1)")));
+                }
                 if sizes.len() != n || types.len() != n || counts.len() != n {
                     return Err(bad(format!(
                         "FIELDS has {n} entries but SIZE {}, TYPE {}, COUNT {}",
@@ -210,10 +217,29 @@ fn parse_header(bytes: &[u8], path: &Path) -> Result<(PcdHeader, usize)> {
                         })
                     })
                     .collect::<Result<Vec<_>>>()?;
+                // Checked: a header is untrusted, and WIDTH × HEIGHT or the point size may
+                // overflow (the data length is checked against them before any allocation).
+                let mut point_size = 0usize;
+                for ((s, c), f) in scalars.iter().zip(&counts).zip(&fields) {
+                    point_size = s
+                        .size()
+                        .checked_mul(*c)
+                        .and_then(|b| point_size.checked_add(b))
+                        .filter(|&b| b <= MAX_POINT_BYTES)
+                        .ok_or_else(|| {
+                            bad(format!(
+                                "field `{f}`: COUNT {c} makes a point larger than \
+                                 {MAX_POINT_BYTES} bytes"
+                            ))
+                        })?;
+                }
                 let width = width.ok_or_else(|| bad("no WIDTH line".into()))?;
                 let height = height.unwrap_or(1);
-                let points = points.unwrap_or(width * height);
-                if points != width * height {
+                let wh = width
+                    .checked_mul(height)
+                    .ok_or_else(|| bad(format!("WIDTH {width} × HEIGHT {height} overflows")))?;
+                let points = points.unwrap_or(wh);
+                if points != wh {
                     return Err(bad(format!(
                         "POINTS {points} ≠ WIDTH {width} × HEIGHT {height}"
                     )));
@@ -245,9 +271,20 @@ fn parse_header(bytes: &[u8], path: &Path) -> Result<(PcdHeader, usize)> {
     }
 }
 
+/// Largest expansion of LZF: a 3-byte back-reference copies up to 264 bytes.
+const LZF_MAX_RATIO: usize = 88;
+
 /// LZF decompression (liblzf's format, used by PCL's `binary_compressed`).
 pub fn lzf_decompress(input: &[u8], out_len: usize) -> std::result::Result<Vec<u8>, String> {
-    let mut out: Vec<u8> = Vec::with_capacity(out_len);
+    if out_len > input.len().saturating_mul(LZF_MAX_RATIO) {
+        return Err(format!(
+            "{} compressed bytes cannot expand to the announced {out_len}",
+            input.len()
+        ));
+    }
+    let mut out: Vec<u8> = Vec::new();
+    out.try_reserve_exact(out_len)
+        .map_err(|e| format!("cannot allocate {out_len} bytes: {e}"))?;
     let mut ip = 0;
     while ip < input.len() {
         let ctrl = input[ip] as usize;
@@ -304,13 +341,56 @@ fn push_point(out: &mut Vec<Point>, x: f64, y: f64, z: f64, i: f64) {
 pub fn parse_pcd(bytes: &[u8], path: impl AsRef<Path>) -> Result<Vec<Point>> {
     let path = path.as_ref();
     let (h, data_at) = parse_header(bytes, path)?;
-    let (xo, xs) = h.locate("x").unwrap();
-    let (yo, ys) = h.locate("y").unwrap();
-    let (zo, zs) = h.locate("z").unwrap();
+    let field = |f: &str| {
+        h.locate(f).ok_or_else(|| {
+            DataError::invalid(
+                path,
+                format!("PCD has no `{f}` field; x, y and z are required"),
+            )
+        })
+    };
+    let (xo, xs) = field("x")?;
+    let (yo, ys) = field("y")?;
+    let (zo, zs) = field("z")?;
     let inten = intensity_field(&h);
     let data = &bytes[data_at..];
+    // Bounded by MAX_POINT_BYTES (every scalar is at least one byte).
     let n_scalars: usize = h.counts.iter().sum();
-    let mut out = Vec::with_capacity(h.points);
+    let ps = h.point_size();
+    // What the header announces is checked against what the file can hold before anything is
+    // allocated: an ascii point takes at least one character per value, a binary point `ps`
+    // bytes, and LZF expands at most ~88× (a 3-byte back-reference yields 264 bytes).
+    let fits = match h.data {
+        PcdData::Ascii => h
+            .points
+            .checked_mul(n_scalars)
+            .is_some_and(|b| b <= data.len()),
+        PcdData::Binary => h.points.checked_mul(ps).is_some_and(|b| b <= data.len()),
+        PcdData::BinaryCompressed => h
+            .points
+            .checked_mul(ps)
+            .is_some_and(|b| b <= data.len().saturating_mul(LZF_MAX_RATIO)),
+    };
+    if !fits {
+        return Err(DataError::invalid(
+            path,
+            format!(
+                "data truncated: the header announces {} points of {ps} bytes, more than the \
+                 {} bytes of data (DATA {}) can hold",
+                h.points,
+                data.len(),
+                match h.data {
+                    PcdData::Ascii => "ascii",
+                    PcdData::Binary => "binary",
+                    PcdData::BinaryCompressed => "binary_compressed",
+                }
+            ),
+        ));
+    }
+    let mut out = Vec::new();
+    out.try_reserve_exact(h.points).map_err(|e| {
+        DataError::invalid(path, format!("cannot allocate {} points: {e}", h.points))
+    })?;
     match h.data {
         PcdData::Ascii => {
             let text = std::str::from_utf8(data)
@@ -355,7 +435,6 @@ pub fn parse_pcd(bytes: &[u8], path: impl AsRef<Path>) -> Result<Vec<Point>> {
             }
         }
         PcdData::Binary => {
-            let ps = h.point_size();
             let need = ps * h.points;
             if data.len() < need {
                 return Err(DataError::invalid(
@@ -386,9 +465,10 @@ pub fn parse_pcd(bytes: &[u8], path: impl AsRef<Path>) -> Result<Vec<Point>> {
             if data.len() < 8 {
                 return Err(DataError::invalid(path, "binary_compressed data truncated"));
             }
-            let csize = u32::from_le_bytes(data[0..4].try_into().unwrap()) as usize;
-            let usize_ = u32::from_le_bytes(data[4..8].try_into().unwrap()) as usize;
-            let ps = h.point_size();
+            let word =
+                |k: usize| u32::from_le_bytes([data[k], data[k + 1], data[k + 2], data[k + 3]]);
+            let csize = word(0) as usize;
+            let usize_ = word(4) as usize;
             if usize_ != ps * h.points {
                 return Err(DataError::invalid(
                     path,
@@ -427,14 +507,14 @@ pub fn parse_pcd(bytes: &[u8], path: impl AsRef<Path>) -> Result<Vec<Point>> {
 /// Reads a PCD file.
 pub fn read_pcd(path: impl AsRef<Path>) -> Result<Vec<Point>> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+    let bytes = read_bytes(path)?;
     parse_pcd(&bytes, path)
 }
 
 /// Reads the header of a PCD file.
 pub fn read_pcd_header(path: impl AsRef<Path>) -> Result<PcdHeader> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+    let bytes = read_bytes(path)?;
     Ok(parse_header(&bytes, path)?.0)
 }
 
@@ -490,7 +570,7 @@ pub fn write_pcd(path: impl AsRef<Path>, points: &[Point], enc: PcdEncoding) -> 
 /// Reads a KITTI `velodyne/*.bin` file (float32 x y z intensity rows).
 pub fn read_bin(path: impl AsRef<Path>) -> Result<Vec<Point>> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+    let bytes = read_bytes(path)?;
     if bytes.len() % 16 != 0 {
         return Err(DataError::invalid(
             path,
@@ -524,7 +604,7 @@ pub fn write_bin(path: impl AsRef<Path>, points: &[Point]) -> Result<()> {
 /// `#` comment, `VERSION` or `FIELDS`; anything else is read as `.bin`).
 pub fn read_points(path: impl AsRef<Path>) -> Result<Vec<Point>> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+    let bytes = read_bytes(path)?;
     let head = &bytes[..bytes.len().min(16)];
     if head.starts_with(b"#") || head.starts_with(b"VERSION") || head.starts_with(b"FIELDS") {
         parse_pcd(&bytes, path)

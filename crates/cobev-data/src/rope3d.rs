@@ -113,6 +113,18 @@ pub fn read_k(path: impl AsRef<Path>) -> Result<nalgebra::Matrix3<f64>> {
         .ok_or_else(|| DataError::invalid(path, "no P2 line"))
 }
 
+/// [`read_k`], then the principal point checked against the image size (input policy).
+pub fn read_k_for_image(
+    path: impl AsRef<Path>,
+    image_size: (u32, u32),
+) -> Result<nalgebra::Matrix3<f64>> {
+    let path = path.as_ref();
+    let k = read_k(path)?;
+    crate::policy::check_intrinsics(&k, Some(image_size))
+        .map_err(|e| DataError::invalid(path, format!("`P2`: {e}")))?;
+    Ok(k)
+}
+
 /// The converters' angle fix for Rope3D rows: when alpha > π, alpha −= 2π and
 /// ry = alpha + atan2(x, z), wrapped to (−π, π]. Other rows are unchanged.
 pub fn fix_angles(o: &mut KittiObject) {
@@ -349,15 +361,28 @@ struct Part {
 }
 
 /// Reads a token list (one token per line; blank lines skipped; a trailing file extension is
-/// not stripped).
+/// not stripped). A token listed twice is an error naming both lines (it would otherwise be
+/// trained on or evaluated twice).
 pub fn read_tokens(path: impl AsRef<Path>) -> Result<Vec<String>> {
     let path = path.as_ref();
-    Ok(read_text(path)?
-        .lines()
-        .map(str::trim)
-        .filter(|l| !l.is_empty())
-        .map(String::from)
-        .collect())
+    let text = read_text(path)?;
+    let mut seen: HashMap<&str, usize> = HashMap::new();
+    let mut out = Vec::new();
+    for (i, l) in text.lines().enumerate() {
+        let t = l.trim();
+        if t.is_empty() {
+            continue;
+        }
+        if let Some(first) = seen.insert(t, i + 1) {
+            return Err(DataError::parse(
+                path,
+                i + 1,
+                format!("id `{t}` is listed twice (first on line {first}); ids must be unique"),
+            ));
+        }
+        out.push(t.to_string());
+    }
+    Ok(out)
 }
 
 /// A Rope3D dataset (full or flat layout, see the module docs).
@@ -576,9 +601,21 @@ impl Rope3dDataset {
     /// The camera: K from P2, cam→ego = the denorm's ground frame, image size from the header.
     pub fn calib(&self, token: &str) -> Result<CameraCalib> {
         let size = image_io::image_size(self.image_path(token)?)?;
-        self.calib_with_image_size(token, size)
+        self.calib_for_image(token, size)
     }
 
+    /// [`Self::calib_with_image_size`] for the frame's real image size: the principal point
+    /// must fit that image (input policy); the error names the calib file.
+    pub fn calib_for_image(&self, token: &str, size: (u32, u32)) -> Result<CameraCalib> {
+        Ok(CameraCalib {
+            k: read_k_for_image(self.calib_path(token)?, size)?,
+            cam2ego: self.denorm(token)?.cam2ego(),
+            image_size: size,
+        })
+    }
+
+    /// The camera with a given image size (not checked against K: callers may pass a
+    /// placeholder).
     pub fn calib_with_image_size(&self, token: &str, size: (u32, u32)) -> Result<CameraCalib> {
         Ok(CameraCalib {
             k: read_k(self.calib_path(token)?)?,
@@ -594,7 +631,7 @@ impl Rope3dDataset {
         let image = image_io::read_rgb(self.image_path(token)?)?;
         let ground = self.denorm(token)?;
         let calib = CameraCalib {
-            k: read_k(self.calib_path(token)?)?,
+            k: read_k_for_image(self.calib_path(token)?, image.dimensions())?,
             cam2ego: ground.cam2ego(),
             image_size: image.dimensions(),
         };

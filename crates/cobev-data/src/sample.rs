@@ -162,7 +162,7 @@ impl Source {
 
 fn load_dair(d: &DairDataset, id: &str, opts: &SampleOptions) -> Result<Sample> {
     let image = image_io::read_rgb(d.image_path(id)?)?;
-    let calib = d.calib_with_image_size(id, image.dimensions())?;
+    let calib = d.calib_for_image(id, image.dimensions())?;
     let objects = d
         .objects(id, opts.dair_labels)?
         .into_iter()

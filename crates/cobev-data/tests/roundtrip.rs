@@ -10,13 +10,15 @@ fn camera() -> CameraCalib {
     let r0 = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
     let r = rot_z(1.7f64.to_radians()) * rot_y(11.0f64.to_radians()) * r0;
     CameraCalib {
+        // A real DAIR-V2X-I camera scaled by 1/30 to the 64×36 test images (the input policy
+        // requires the principal point to fit the image size).
         k: Matrix3::new(
-            2183.375019,
+            2183.375019 / 30.0,
             0.0,
-            940.590363,
+            940.590363 / 30.0,
             0.0,
-            2329.297332,
-            567.568405,
+            2329.297332 / 30.0,
+            567.568405 / 30.0,
             0.0,
             0.0,
             1.0,
@@ -437,11 +439,24 @@ fn rope3d_full_layout() {
 
 proptest::proptest! {
     /// DAIR label JSON holds arbitrary f64 values bit-exactly (shortest round-trip printing and
-    /// serde_json's `float_roundtrip` parsing).
+    /// serde_json's `float_roundtrip` parsing): any bit pattern within the input policy's ranges
+    /// (data-specs/README.md; values outside them are rejected at read time), subnormals and
+    /// zeros included. Each value is an arbitrary f64 wrapped into its field's range.
     #[test]
     fn dair_label_floats_round_trip_bit_exact(
-        vals in proptest::collection::vec(proptest::num::f64::NORMAL | proptest::num::f64::SUBNORMAL | proptest::num::f64::ZERO, 12),
+        raw in proptest::collection::vec(proptest::num::f64::NORMAL | proptest::num::f64::SUBNORMAL | proptest::num::f64::ZERO, 12),
     ) {
+        // alpha, bbox ×4, h w l, x y z, rotation → their policy bound.
+        let bound = [100.0, 1e6, 1e6, 1e6, 1e6, 100.0, 100.0, 100.0, 1e4, 1e4, 1e4, 100.0];
+        let vals: Vec<f64> = raw
+            .iter()
+            .zip(bound)
+            .enumerate()
+            .map(|(i, (&v, b))| {
+                let v = if v.abs() <= b { v } else { v % b };
+                if (5..8).contains(&i) { v.abs() } else { v }
+            })
+            .collect();
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("l.json");
         let o = DairObject {

@@ -24,7 +24,8 @@ pub struct RoiMask {
 
 impl RoiMask {
     pub fn load(path: &Path) -> Result<Self> {
-        let img = image::open(path)
+        let bytes = cobev_data::error::read_bytes(path)?;
+        let img = image::load_from_memory(&bytes)
             .map_err(|e| DataError::invalid(path, format!("cannot decode ROI mask: {e}")))?
             .to_rgb8();
         Ok(RoiMask { img })

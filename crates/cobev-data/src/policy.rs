@@ -1,0 +1,224 @@
+//! The input policy (data-specs/README.md, "Input policy"): the plausible ranges every reader
+//! enforces, in one place. Each check returns the message of the violation (field, value,
+//! allowed range); the reader wraps it in a [`crate::DataError`] naming the file and line.
+
+use nalgebra::Matrix3;
+
+/// A value as a message shows it: plain decimals for ordinary magnitudes, an exponent for tiny
+/// or huge ones (`1e-300`, not 300 zeros).
+pub fn num(v: f64) -> String {
+    let a = v.abs();
+    if v == 0.0 || !v.is_finite() || (1e-6..1e15).contains(&a) {
+        format!("{v}")
+    } else {
+        format!("{v:e}")
+    }
+}
+
+/// Focal lengths fx, fy (pixels): a real camera has tens to tens of thousands; below 1 px or
+/// above 1e6 px the intrinsics are ill-conditioned (the lifting inverts K).
+pub const FOCAL_RANGE_PX: (f64, f64) = (1.0, 1e6);
+/// Principal point (pixels) when the image size is unknown.
+pub const PRINCIPAL_RANGE_PX: (f64, f64) = (-1e6, 1e6);
+/// Principal point relative to a known image size (w, h): cx ∈ [−w, 2w], cy ∈ [−h, 2h]. Wider
+/// than the image so crops and principal-point perturbations stay valid, narrow enough that
+/// intrinsics of another resolution (e.g. 1920×1080 K with a 192×108 image) are caught.
+pub const PRINCIPAL_SLACK: f64 = 1.0;
+/// Skew K[0][1] (pixels, absolute).
+pub const MAX_SKEW_PX: f64 = 1e6;
+/// Smallest accepted ratio of K's smallest to largest singular value.
+pub const MIN_K_RCOND: f64 = 1e-12;
+/// Box dimensions h, w, l (metres): a label must be ≥ 0 (0 marks KITTI's DontCare / 2D-only
+/// rows) and below 100 m.
+pub const BOX_DIM_RANGE_M: (f64, f64) = (0.0, 100.0);
+/// Box dimensions of a *prediction* (a row with a score), metres: any non-negative size up to
+/// the location bound (an untrained model may predict absurd sizes; that is a result, not a
+/// malformed file).
+pub const PRED_DIM_RANGE_M: (f64, f64) = (0.0, MAX_ABS_LOCATION_M);
+/// Box locations x, y, z (metres, camera or ego frame): |v| ≤ 1e4 (the datasets label to
+/// ~200 m; the KITTI convention's −1000 placeholder of 2D-only rows fits).
+pub const MAX_ABS_LOCATION_M: f64 = 1e4;
+/// Angles (rotation_y, alpha, yaw; radians): |v| ≤ 100 (any wrap of a real angle fits; the
+/// KITTI placeholder −10 too).
+pub const MAX_ABS_ANGLE_RAD: f64 = 100.0;
+/// 2D box coordinates (pixels): |v| ≤ 1e6.
+pub const MAX_ABS_PIXEL: f64 = 1e6;
+
+/// Checks a 3×3 intrinsic matrix: finite, fx, fy in [`FOCAL_RANGE_PX`] (after dividing by
+/// K[2][2], which must be > 0), bottom row (0, 0, K[2][2]), bounded skew and principal point
+/// (relative to `image_size` when known), and well-conditioned (K⁻¹ exists and is accurate).
+pub fn check_intrinsics(k: &Matrix3<f64>, image_size: Option<(u32, u32)>) -> Result<(), String> {
+    if let Some(v) = k.iter().find(|v| !v.is_finite()) {
+        return Err(format!("K holds {}, must be finite", num(*v)));
+    }
+    let k22 = k[(2, 2)];
+    if k22 <= 0.0 || k[(2, 0)] != 0.0 || k[(2, 1)] != 0.0 {
+        return Err(format!(
+            "bottom row is ({}, {}, {}), must be (0, 0, s) with s > 0",
+            k[(2, 0)],
+            k[(2, 1)],
+            k22
+        ));
+    }
+    let (lo, hi) = FOCAL_RANGE_PX;
+    for (name, v) in [("fx", k[(0, 0)] / k22), ("fy", k[(1, 1)] / k22)] {
+        if !(lo..=hi).contains(&v) {
+            return Err(format!("{name} = {} px, allowed {lo}..={hi} px", num(v)));
+        }
+    }
+    let skew = k[(0, 1)] / k22;
+    if skew.abs() > MAX_SKEW_PX || k[(1, 0)] != 0.0 {
+        return Err(format!(
+            "skew K[0][1] = {}, K[1][0] = {}: allowed |skew| ≤ {MAX_SKEW_PX} px and K[1][0] = 0",
+            num(skew),
+            num(k[(1, 0)])
+        ));
+    }
+    let (cx, cy) = (k[(0, 2)] / k22, k[(1, 2)] / k22);
+    let ranges = match image_size {
+        Some((w, h)) if w > 0 && h > 0 => {
+            let r = |n: u32| {
+                (
+                    -PRINCIPAL_SLACK * n as f64,
+                    (1.0 + PRINCIPAL_SLACK) * n as f64,
+                )
+            };
+            [
+                ("cx", cx, r(w), "image width"),
+                ("cy", cy, r(h), "image height"),
+            ]
+        }
+        _ => [
+            ("cx", cx, PRINCIPAL_RANGE_PX, "no image size"),
+            ("cy", cy, PRINCIPAL_RANGE_PX, "no image size"),
+        ],
+    };
+    for (name, v, (lo, hi), why) in ranges {
+        if !(lo..=hi).contains(&v) {
+            let size = image_size.map_or(String::new(), |(w, h)| format!(" ({w}×{h} image)"));
+            return Err(format!(
+                "{name} = {} px outside the plausible {lo}..={hi} px ({why}){size}",
+                num(v)
+            ));
+        }
+    }
+    let sv = k.singular_values();
+    let (smin, smax) = (sv.min(), sv.max());
+    if !(smax > 0.0 && smin / smax >= MIN_K_RCOND) || k.try_inverse().is_none() {
+        return Err(format!(
+            "K is ill-conditioned (singular values {smin:e}..{smax:e}, ratio below {MIN_K_RCOND:e})"
+        ));
+    }
+    Ok(())
+}
+
+/// Checks one labelled 3D box (h, w, l and location x, y, z, any frame) and its angles:
+/// finite, dimensions in [`BOX_DIM_RANGE_M`], |location| ≤ [`MAX_ABS_LOCATION_M`], |angle| ≤
+/// [`MAX_ABS_ANGLE_RAD`]. `dims` and `loc` name their fields.
+pub fn check_box(
+    dims: [(&str, f64); 3],
+    loc: [(&str, f64); 3],
+    angles: &[(&str, f64)],
+) -> Result<(), String> {
+    check_box_in(BOX_DIM_RANGE_M, dims, loc, angles)
+}
+
+/// [`check_box`] with another range of the dimensions (e.g. [`PRED_DIM_RANGE_M`]).
+pub fn check_box_in(
+    (lo, hi): (f64, f64),
+    dims: [(&str, f64); 3],
+    loc: [(&str, f64); 3],
+    angles: &[(&str, f64)],
+) -> Result<(), String> {
+    for (name, v) in dims {
+        if !(lo..=hi).contains(&v) {
+            return Err(format!(
+                "field `{name}`: {} m, allowed {lo}..={hi} m",
+                num(v)
+            ));
+        }
+    }
+    for (name, v) in loc {
+        if !(-MAX_ABS_LOCATION_M..=MAX_ABS_LOCATION_M).contains(&v) {
+            return Err(format!(
+                "field `{name}`: {} m, allowed −{MAX_ABS_LOCATION_M}..={MAX_ABS_LOCATION_M} m",
+                num(v)
+            ));
+        }
+    }
+    check_angles(angles)
+}
+
+/// Checks angles (radians): |v| ≤ [`MAX_ABS_ANGLE_RAD`].
+pub fn check_angles(angles: &[(&str, f64)]) -> Result<(), String> {
+    for &(name, v) in angles {
+        if !(-MAX_ABS_ANGLE_RAD..=MAX_ABS_ANGLE_RAD).contains(&v) {
+            return Err(format!(
+                "field `{name}`: {} rad, allowed −{MAX_ABS_ANGLE_RAD}..={MAX_ABS_ANGLE_RAD} rad",
+                num(v)
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Checks 2D box pixel coordinates: |v| ≤ [`MAX_ABS_PIXEL`].
+pub fn check_pixels(vals: &[(&str, f64)]) -> Result<(), String> {
+    for &(name, v) in vals {
+        if !(-MAX_ABS_PIXEL..=MAX_ABS_PIXEL).contains(&v) {
+            return Err(format!(
+                "field `{name}`: {} px, allowed −{MAX_ABS_PIXEL}..={MAX_ABS_PIXEL} px",
+                num(v)
+            ));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn k(fx: f64, fy: f64, cx: f64, cy: f64) -> Matrix3<f64> {
+        Matrix3::new(fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0)
+    }
+
+    #[test]
+    fn intrinsics_ranges() {
+        assert!(check_intrinsics(&k(2181.2, 2176.5, 958.2, 542.9), Some((1920, 1080))).is_ok());
+        assert!(check_intrinsics(&k(151.3, 149.8, 99.2, 61.7), None).is_ok());
+        let e = check_intrinsics(&k(1e-300, 1e-300, 958.0, 540.0), None).unwrap_err();
+        assert!(
+            e.contains("fx = 1e-300") && e.contains("1..=1000000"),
+            "{e}"
+        );
+        let e = check_intrinsics(&k(2000.0, 2000.0, 960.0, 540.0), Some((192, 108))).unwrap_err();
+        assert!(e.contains("cx = 960") && e.contains("192×108"), "{e}");
+        let mut bad = k(2000.0, 2000.0, 960.0, 540.0);
+        bad[(2, 1)] = 0.5;
+        assert!(check_intrinsics(&bad, None).is_err());
+    }
+
+    #[test]
+    fn box_ranges() {
+        let ok = check_box(
+            [("h", 1.5), ("w", 1.8), ("l", 4.2)],
+            [("x", 1.0), ("y", 2.0), ("z", 30.0)],
+            &[("ry", 0.3)],
+        );
+        assert!(ok.is_ok());
+        let e = check_box(
+            [("h", -1.0), ("w", 1.8), ("l", 4.2)],
+            [("x", 1.0), ("y", 2.0), ("z", 30.0)],
+            &[],
+        )
+        .unwrap_err();
+        assert!(e.contains("`h`") && e.contains("-1"), "{e}");
+        assert!(check_box(
+            [("h", 1.0), ("w", 1.8), ("l", 4.2)],
+            [("x", 1e300), ("y", 2.0), ("z", 30.0)],
+            &[]
+        )
+        .is_err());
+    }
+}
