@@ -46,8 +46,8 @@ pub struct LiftingCamera {
 pub enum GeometryError {
     #[error("{what} is not finite")]
     NonFinite { what: &'static str },
-    #[error("intrinsics: fx = {fx}, fy = {fy} must be positive and K[2] = (0, 0, 1)")]
-    Intrinsics { fx: f64, fy: f64 },
+    #[error("intrinsics (fx = {fx}, fy = {fy}): {reason}")]
+    Intrinsics { fx: f64, fy: f64, reason: String },
     #[error("cam2ego: rotation part is not orthonormal (‖RᵀR − I‖ = {err:.2e}) or bottom row is not (0, 0, 0, 1)")]
     Extrinsics { err: f64 },
     #[error("ida must be [[A, 0, b], [0 0 1 0], [0 0 0 1]] with invertible A ({reason})")]
@@ -84,16 +84,17 @@ impl LiftingCamera {
         all_finite(&ida, "ida")?;
         all_finite(&bda, "bda")?;
         let k = &calib.k;
-        if !(k[(0, 0)] > 0.0 && k[(1, 1)] > 0.0)
-            || k[(2, 0)] != 0.0
-            || k[(2, 1)] != 0.0
-            || k[(2, 2)] != 1.0
-        {
-            return Err(GeometryError::Intrinsics {
-                fx: k[(0, 0)],
-                fy: k[(1, 1)],
-            });
+        let intrinsics = |reason: String| GeometryError::Intrinsics {
+            fx: k[(0, 0)],
+            fy: k[(1, 1)],
+            reason,
+        };
+        if k[(2, 0)] != 0.0 || k[(2, 1)] != 0.0 || k[(2, 2)] != 1.0 {
+            return Err(intrinsics("the bottom row of K must be (0, 0, 1)".into()));
         }
+        // The readers' policy (plausible focal lengths, well-conditioned K), so that everything
+        // LiftingTransform inverts is invertible: fx = fy = 1e-300 passes `> 0` but not this.
+        cobev_data::policy::check_intrinsics(k, None).map_err(intrinsics)?;
         let r = rotation_part(&calib.cam2ego);
         let err = (r.transpose() * r - Matrix3::identity()).norm();
         let bottom = calib.cam2ego.fixed_view::<1, 4>(3, 0).into_owned();
@@ -120,7 +121,7 @@ impl LiftingCamera {
             });
         }
         let a = Matrix2::new(ida[(0, 0)], ida[(0, 1)], ida[(1, 0)], ida[(1, 1)]);
-        if a.determinant().abs() < 1e-12 {
+        if a.determinant().abs() < 1e-12 || a.try_inverse().is_none() {
             return Err(GeometryError::Ida {
                 reason: format!("det A = {}", a.determinant()),
             });
@@ -194,20 +195,44 @@ pub struct LiftingTransform {
 }
 
 impl LiftingTransform {
+    /// The transform of a camera. A [`LiftingCamera`] built by [`LiftingCamera::new`] always has
+    /// one; one assembled field by field with a singular K or ida gets a transform whose every
+    /// point is NaN (dropped by the pooling), never a panic. Use [`Self::try_new`] to get the
+    /// reason instead.
     pub fn new(cam: &LiftingCamera, convention: Convention) -> Self {
+        Self::try_new(cam, convention).unwrap_or_else(|_| {
+            let nan3 = Matrix3::from_element(f64::NAN);
+            LiftingTransform {
+                ida_inv: Matrix2::from_element(f64::NAN),
+                ida_b: Vector2::from_element(f64::NAN),
+                depth_m: nan3,
+                t: Vec3::from_element(f64::NAN),
+                ray_m: nan3,
+                height_m: nan3,
+                cam_height: f64::NAN,
+                convention,
+            }
+        })
+    }
+
+    /// The transform of a camera, or why its K or ida cannot be inverted.
+    pub fn try_new(cam: &LiftingCamera, convention: Convention) -> Result<Self, GeometryError> {
         let ida = &cam.ida;
         let a = Matrix2::new(ida[(0, 0)], ida[(0, 1)], ida[(1, 0)], ida[(1, 1)]);
-        let ida_inv = a.try_inverse().expect("validated by LiftingCamera::new");
+        let ida_inv = a.try_inverse().ok_or_else(|| GeometryError::Ida {
+            reason: format!("A is not invertible (det A = {})", a.determinant()),
+        })?;
         let ground = cam.calib.ground();
         let rv = ground.sensor2virtual_rotation();
-        let k_inv = cam
-            .calib
-            .k
-            .try_inverse()
-            .expect("validated by LiftingCamera::new");
+        let k = &cam.calib.k;
+        let k_inv = k.try_inverse().ok_or_else(|| GeometryError::Intrinsics {
+            fx: k[(0, 0)],
+            fy: k[(1, 1)],
+            reason: "K is not invertible".into(),
+        })?;
         let ego = cam.bda * cam.calib.cam2ego;
         let r = rotation_part(&ego);
-        LiftingTransform {
+        Ok(LiftingTransform {
             ida_inv,
             ida_b: Vector2::new(ida[(0, 3)], ida[(1, 3)]),
             depth_m: r * k_inv,
@@ -216,7 +241,7 @@ impl LiftingTransform {
             height_m: r * rv.transpose(),
             cam_height: ground.camera_height(),
             convention,
-        }
+        })
     }
 
     /// Camera height H (m) above the ego z = 0 plane.
@@ -438,6 +463,34 @@ mod tests {
             LiftingCamera::new(below, Mat4::identity(), Mat4::identity()),
             Err(GeometryError::CameraHeight { .. })
         ));
+    }
+
+    /// Issue 12: fx = fy = 1e-300 is positive but K is numerically singular (det underflows to
+    /// 0); it used to pass the check and panic in `try_inverse().expect(..)`.
+    #[test]
+    fn ill_conditioned_intrinsics_are_an_error_not_a_panic() {
+        let mut bad = odd_camera();
+        bad.k[(0, 0)] = 1e-300;
+        bad.k[(1, 1)] = 1e-300;
+        let e = LiftingCamera::new(bad.clone(), Mat4::identity(), Mat4::identity()).unwrap_err();
+        let msg = e.to_string();
+        assert!(matches!(e, GeometryError::Intrinsics { .. }), "{msg}");
+        assert!(
+            msg.contains("fx = 1e-300") && msg.contains("1..=1000000"),
+            "{msg}"
+        );
+        // A camera assembled field by field, bypassing the check: no panic, no finite point.
+        let cam = LiftingCamera {
+            calib: bad,
+            ida: Mat4::identity(),
+            bda: Mat4::identity(),
+        };
+        assert!(LiftingTransform::try_new(&cam, Convention::Paper).is_err());
+        let tf = LiftingTransform::new(&cam, Convention::Paper);
+        assert!(!tf
+            .depth_point(10.0, 10.0, 5.0)
+            .iter()
+            .any(|v| v.is_finite()));
     }
 
     #[test]
