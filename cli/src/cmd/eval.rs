@@ -188,9 +188,15 @@ pub struct CheckpointArgs {
     /// Only the first N frames of the split.
     #[arg(long, requires = "checkpoint")]
     pub limit: Option<usize>,
-    /// Output folder of checkpoint mode.
+    /// Output folder of checkpoint mode. It must be empty or a previous output of `cobev eval
+    /// --checkpoint`, whose eval.json, eval.txt and pred/*.txt are removed first, so the folder
+    /// holds this run's outputs only.
     #[arg(long, default_value = "runs/eval", requires = "checkpoint")]
     pub out: PathBuf,
+    /// Write into --out even if it holds other files (they are kept; only the command's own
+    /// files are removed).
+    #[arg(long, requires = "checkpoint")]
+    pub force: bool,
 }
 
 fn run_checkpoint(a: &Args, ckpt: &Path) -> anyhow::Result<()> {
@@ -222,7 +228,16 @@ fn run_checkpoint(a: &Args, ckpt: &Path) -> anyhow::Result<()> {
         batch_size: None,
         progress: true,
     };
-    let o = cobev_pipeline::run::eval_checkpoint(&cfg, ckpt, &run)?;
+    cobev_pipeline::outdir::EVAL_CHECKPOINT.clear_owned(&a.model.out, a.model.force)?;
+    let o = match cobev_pipeline::run::eval_checkpoint(&cfg, ckpt, &run) {
+        Ok(o) => o,
+        Err(e) => {
+            // A failed run leaves no partial predictions behind.
+            let _ = cobev_pipeline::outdir::EVAL_CHECKPOINT.clear_owned(&a.model.out, true);
+            let _ = std::fs::remove_dir(a.model.out.join("pred"));
+            return Err(e.into());
+        }
+    };
     print!("{}", o.result.table());
     eprintln!(
         "{} frames at {:.2} frames/s; predictions in {}, report {} and {}",

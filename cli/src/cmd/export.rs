@@ -29,9 +29,13 @@ pub struct Args {
     /// for `cobev train --init-from` or any `--checkpoint` option.
     #[arg(long)]
     pub weights_only: bool,
-    /// Bundle folder (written atomically).
+    /// Bundle folder (written atomically). An existing folder is replaced only when it is a
+    /// previous output of `cobev export` (nothing but its files in it).
     #[arg(long)]
     pub out: PathBuf,
+    /// Replace --out even if it holds other files (they are deleted with the folder).
+    #[arg(long)]
+    pub force: bool,
 }
 
 /// Parses `WxH`.
@@ -77,6 +81,13 @@ pub fn camera(
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let cfg = TrainConfig::from_file(&a.config)?;
+    // The folder is replaced as a whole: never one holding anything but a previous output.
+    let owned = if a.weights_only {
+        cobev_pipeline::outdir::EXPORT_WEIGHTS
+    } else {
+        cobev_pipeline::outdir::EXPORT_BUNDLE
+    };
+    owned.check(&a.out, a.force)?;
     if a.weights_only {
         // Check the checkpoint against the config first, as for a bundle.
         cobev_pipeline::model::from_checkpoint(&a.checkpoint, &cfg.model)?;

@@ -16,11 +16,16 @@ pub struct Args {
     /// Tr_velo_to_cam); the image size is the first image's.
     #[arg(long)]
     pub camera: Option<PathBuf>,
+    /// Output folder: empty, or a previous output of `cobev infer` (only .txt and .png files).
     #[arg(long, default_value = "runs/infer")]
     pub out: PathBuf,
+    /// Write into --out even if it holds other files (same-named .txt/.png are overwritten).
+    #[arg(long)]
+    pub force: bool,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    cobev_pipeline::outdir::INFER.check(&a.out, a.force)?;
     let bundle = load_bundle(&a.bundle)?;
     let calib = match &a.camera {
         Some(c) => {

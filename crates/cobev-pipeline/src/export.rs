@@ -540,6 +540,23 @@ pub fn infer_images(
 ) -> Result<Vec<InferredImage>> {
     use crate::inference::{InferFrame, Predictor};
     use cobev_data::perturb::CameraPerturbation;
+    // Outputs are named by the image's file stem: two inputs with one stem would overwrite
+    // each other's results.
+    let mut stems: HashMap<String, &Path> = HashMap::new();
+    for img in images {
+        let stem = img
+            .file_stem()
+            .map(|s| s.to_string_lossy().to_string())
+            .unwrap_or_else(|| "image".into());
+        if let Some(first) = stems.insert(stem.clone(), img) {
+            return Err(PipelineError::invalid(format!(
+                "{} and {} have the same file stem `{stem}`: their outputs {stem}.txt and \
+                 {stem}.png would overwrite each other; run them separately (another --out)",
+                first.display(),
+                img.display()
+            )));
+        }
+    }
     let base = match (calib, &bundle.info.camera) {
         (Some(c), _) => c.clone(),
         (None, Some(c)) => c.calib(),

@@ -39,6 +39,7 @@ pub mod loader;
 pub mod metrics;
 pub mod model;
 pub mod optim;
+pub mod outdir;
 pub mod robustness;
 pub mod run;
 pub mod schedule;
