@@ -90,6 +90,22 @@ fn commands_never_destroy_or_mix_outputs() {
     let t = setup();
     let (c, ck) = (s(&t.config), s(&t.ckpt));
 
+    // (Input policy, through the binary.) A head task naming a class the dataset does not
+    // have is an error naming the field, before anything is written.
+    let mut bad = json(&t.config);
+    bad["model"]["head"]["tasks"][3][0] = "bicycel".into();
+    let p = t.root.join("bad-classes.json");
+    std::fs::write(&p, bad.to_string()).unwrap();
+    let run = t.root.join("run-bad");
+    let err = fails(&["train", "--config", s(&p), "--out", s(&run)]);
+    assert!(
+        err.contains("bad-classes.json")
+            && err.contains("model.head.tasks[3][0]")
+            && err.contains("bicycel"),
+        "{err}"
+    );
+    assert!(!run.exists());
+
     // export: a folder with the user's files is refused and left alone.
     let out = t.root.join("mine");
     std::fs::create_dir_all(&out).unwrap();

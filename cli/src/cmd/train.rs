@@ -38,6 +38,12 @@ pub struct Args {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let cfg = TrainConfig::from_file(&a.config)?;
+    // A head class the training set does not have would silently stay untrained.
+    let train_set = cfg.data.train.open()?;
+    cfg.model
+        .check_classes(&train_set.options().classes.names)
+        .map_err(|e| e.within("model").in_file(&a.config))?;
+    drop(train_set);
     let deadline = match a.minutes {
         Some(m) if m.is_finite() && m > 0.0 => {
             Some(std::time::Instant::now() + std::time::Duration::from_secs_f64(m * 60.0))

@@ -1001,6 +1001,28 @@ fn check_pos(field: &str, v: f64, hi: f64) -> Result<(), ConfigError> {
     }
 }
 
+impl DetectorConfig {
+    /// Checks the head's classes against the class list of the dataset it is trained or
+    /// evaluated on: a task naming a class the dataset does not have (a typo, another
+    /// benchmark's name) would never get a target and silently stay untrained. The error names
+    /// the field `head.tasks[i][j]`, the value and the dataset's classes.
+    pub fn check_classes<S: AsRef<str>>(&self, dataset_classes: &[S]) -> Result<(), ConfigError> {
+        for (i, task) in self.head.tasks.iter().enumerate() {
+            for (j, name) in task.iter().enumerate() {
+                if !dataset_classes.iter().any(|k| k.as_ref() == name) {
+                    let known: Vec<&str> = dataset_classes.iter().map(AsRef::as_ref).collect();
+                    return Err(ConfigError::new(
+                        format!("head.tasks[{i}][{j}]"),
+                        format!("{name:?}"),
+                        format!("a class of the dataset's class list ({})", known.join(", ")),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1089,5 +1111,21 @@ mod tests {
         assert_eq!(c.validate().unwrap_err().field, "loss.code_weights");
         c.loss.code_weights.truncate(8);
         c.validate().unwrap();
+    }
+
+    /// Issue 12: a head task naming an unknown class is an error naming the field.
+    #[test]
+    fn head_classes_must_be_the_datasets() {
+        let mut c = DetectorConfig::default();
+        let names = c.head.class_names();
+        c.check_classes(&names).unwrap();
+        c.head.tasks[1][1] = "constructoin_vehicle".into();
+        let e = c.check_classes(&names).unwrap_err();
+        assert_eq!(e.field, "head.tasks[1][1]");
+        let m = e.to_string();
+        assert!(
+            m.contains("\"constructoin_vehicle\"") && m.contains("car, truck"),
+            "{m}"
+        );
     }
 }
