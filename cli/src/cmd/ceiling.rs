@@ -23,9 +23,13 @@ pub struct Args {
     /// Only the first N frames of the split.
     #[arg(long)]
     pub limit: Option<usize>,
-    /// Folder for the snapped predictions (pred/), eval.json and eval.txt.
+    /// Folder for the snapped predictions (pred/), eval.json and eval.txt (empty, or a
+    /// previous output of this command or `eval --checkpoint`, whose files are replaced).
     #[arg(long, default_value = "runs/ceiling")]
     pub out: PathBuf,
+    /// Write into --out even if it holds other files (they are kept).
+    #[arg(long)]
+    pub force: bool,
     #[arg(long)]
     pub quiet: bool,
 }
@@ -44,6 +48,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         progress: !a.quiet,
         ..Default::default()
     };
+    cobev_pipeline::outdir::EVAL_CHECKPOINT.clear_owned(&a.out, a.force)?;
     let (out, c) = ceiling(&cfg, model.as_ref(), a.snap_bev, &run)?;
     print!("{}", out.result.table());
     let pct = |n: usize| 100.0 * n as f64 / c.boxes.max(1) as f64;

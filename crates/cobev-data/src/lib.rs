@@ -10,15 +10,16 @@ pub mod classes;
 pub mod dair;
 pub mod depth_map;
 pub mod error;
+pub mod fixtures;
 pub mod frames;
 pub mod image_io;
 pub mod kitti;
 pub mod kitti_layout;
 pub mod pcd;
 pub mod perturb;
+pub mod policy;
 pub mod rope3d;
 pub mod sample;
-pub mod shared;
 pub mod warp;
 
 pub use error::{DataError, Result};

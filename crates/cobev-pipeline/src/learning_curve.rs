@@ -75,12 +75,15 @@ pub fn learning_curve(
             continue;
         }
         for split in splits {
+            let dir = out.join(format!("step-{step}")).join(split);
+            // Each evaluation folder holds one evaluation (a previous curve's is replaced).
+            crate::outdir::EVAL_CHECKPOINT.clear_owned(&dir, false)?;
             let e = eval_checkpoint(
                 cfg,
                 ckpt,
                 &EvalRun {
                     split: split.clone(),
-                    out_dir: out.join(format!("step-{step}")).join(split),
+                    out_dir: dir,
                     limit,
                     ..Default::default()
                 },
