@@ -42,10 +42,10 @@ pub struct LiftTargets {
     pub height_bins: Vec<i32>,
 }
 
-/// The index of the bin value nearest `x`, if `x` lies in the configured `range` (min, max)
-/// or within half a bin of the first or last value. (The paper's bins are the upper edges of
-/// the cells, so its first height bin sits above the range's minimum: the ground, at the
-/// minimum, belongs to it.)
+/// The index of the bin value nearest `x`, if `x` lies within half a bin (the first or last
+/// gap) of the configured `range` (min, max) or of the first or last value. (The paper's bins
+/// are the upper edges of the cells, so its first height bin sits above the range's minimum:
+/// the ground, at the minimum, belongs to it, rounding and sensor noise included.)
 pub fn nearest_bin(values: &[f64], x: f64, range: (f64, f64)) -> Option<usize> {
     let n = values.len();
     if n == 0 || !x.is_finite() {
@@ -57,8 +57,8 @@ pub fn nearest_bin(values: &[f64], x: f64, range: (f64, f64)) -> Option<usize> {
     } else {
         (half_gap(0, 1), half_gap(n - 2, n - 1))
     };
-    let lo = (values[0] - lo_pad).min(range.0);
-    let hi = (values[n - 1] + hi_pad).max(range.1);
+    let lo = (values[0] - lo_pad).min(range.0 - lo_pad);
+    let hi = (values[n - 1] + hi_pad).max(range.1 + hi_pad);
     if x < lo || x > hi {
         return None;
     }
@@ -237,7 +237,8 @@ mod tests {
         assert_eq!(nearest_bin(&v, f64::NAN, r), None);
         // The configured range widens the first bin (the ground below the paper's first bin).
         assert_eq!(nearest_bin(&v, 0.0, (0.0, 4.0)), Some(0));
-        assert_eq!(nearest_bin(&v, -0.01, (0.0, 4.0)), None);
+        assert_eq!(nearest_bin(&v, -0.5, (0.0, 4.0)), Some(0));
+        assert_eq!(nearest_bin(&v, -0.51, (0.0, 4.0)), None);
     }
 
     #[test]

@@ -112,7 +112,13 @@ fn each_point_targets_its_nearest_ray_and_lifts_back_onto_itself() {
                     continue;
                 }
                 let a = aug_px.unwrap();
-                assert_eq!(with.len(), 1, "{id}: one point, {} cells", with.len());
+                assert_eq!(
+                    with.len(),
+                    1,
+                    "{id}: one point, {} cells (camera {pc:?}, pixel {a:?}, height {})",
+                    with.len(),
+                    base.calib.ground().signed_distance(&pc)
+                );
                 let cell = with[0];
                 let (row, col) = (cell / gw, cell % gw);
                 // The nearest ray, found independently.

@@ -34,6 +34,13 @@ fn micro(mode: LiftingMode) -> DetectorConfig {
     c.lifting.mid_channels = 4;
     // Dropout would draw a new mask per evaluation.
     c.lifting.aspp_dropout = 0.0;
+    // Without pretrained weights the stem trains, so its BatchNorm would run on batch
+    // statistics: every image pixel then moves every pre-ReLU value of the stem, and a central
+    // difference on the image crosses a ReLU or max-pool kink somewhere (relative error 1e-4 on
+    // one element). The image backbone's BatchNorms use running statistics here, as the frozen
+    // stem did before; train-mode BatchNorm has its own finite-difference checks (nn_layers,
+    // cobev_ops::channel_affine) and runs in every other module of this check.
+    c.backbone.norm_eval = true;
     c.fusion.cfs_reduction_ratio = 2;
     c.bev_encoder.base_channels = 2;
     c.bev_encoder.neck_out_channels = vec![2, 2, 2, 2];
