@@ -127,7 +127,7 @@ pub fn write_depth_png(
 /// depth encoding). An 8-bit or colour PNG is an error: it cannot hold the encoding.
 pub fn read_depth_png(path: impl AsRef<Path>) -> Result<DepthMap> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+    let bytes = crate::error::read_bytes(path)?;
     if image::guess_format(&bytes).ok() != Some(ImageFormat::Png) {
         return Err(DataError::invalid(path, "depth map: not a PNG file"));
     }

@@ -126,12 +126,33 @@ fn one_step_reaches_every_trainable_parameter() {
             "nothing trainable under {prefix}"
         );
     }
-    // The frozen stem (frozen_stages = 0) is not trained and gets no gradient.
+    // Without pretrained weights `frozen_stages = 0` freezes nothing: the random stem trains
+    // and gets a gradient.
+    assert_eq!(cfg.backbone.frozen_stages, 0);
+    assert!(cfg.backbone.pretrained.is_none());
     let d = vm.data().lock().unwrap();
     let stem = &d["backbone.img_backbone.conv1.weight"];
-    assert!(!trainable
+    assert!(trainable
         .iter()
         .any(|(n, _)| n.starts_with("backbone.img_backbone.conv1.")));
-    assert!(grads.get(stem.as_tensor()).is_none());
+    assert!(grads.get(stem.as_tensor()).is_some());
     assert!(!trainable.iter().any(|(n, _)| n.ends_with("running_mean")));
+    drop(d);
+    // With pretrained weights the same setting freezes the stem (conv1 + bn1).
+    let mut pre = cfg.clone();
+    pre.backbone.pretrained = Some("resnet18.pth".into());
+    let vm2 = VarMap::new();
+    let det2 = Detector::new(pre, VarBuilder::from_varmap(&vm2, DType::F32, &dev)).unwrap();
+    let frozen: Vec<String> = det2
+        .trainable_vars(&vm2)
+        .into_iter()
+        .map(|(n, _)| n)
+        .collect();
+    assert!(!frozen
+        .iter()
+        .any(|n| n.starts_with("backbone.img_backbone.conv1.")
+            || n.starts_with("backbone.img_backbone.bn1.")));
+    assert!(frozen
+        .iter()
+        .any(|n| n.starts_with("backbone.img_backbone.layer1.")));
 }

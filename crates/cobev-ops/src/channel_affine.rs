@@ -40,7 +40,7 @@ fn affine_kernel<T: Real>(x: &[T], s: &[T], t: &[T], c: usize, plane: usize) -> 
 /// `[2, C]`: row 0 = Σ dy · x, row 1 = Σ dy per channel (planes summed in order per thread
 /// block, then the blocks in order, so the result does not depend on the thread count).
 fn sums_kernel<T: Real>(dy: &[T], x: &[T], c: usize, plane: usize) -> Vec<T> {
-    let n_planes = if plane == 0 { 0 } else { dy.len() / plane };
+    let n_planes = dy.len().checked_div(plane).unwrap_or(0);
     let per: Vec<(T, T)> = (0..n_planes)
         .into_par_iter()
         .map(|i| {
