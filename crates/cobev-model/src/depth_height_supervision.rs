@@ -72,6 +72,41 @@ pub fn nearest_bin(values: &[f64], x: f64, range: (f64, f64)) -> Option<usize> {
     })
 }
 
+/// The feature cell (row, column) whose frustum ray is nearest the pixel where camera-frame
+/// point `pc` lands in the network input (projected with K, moved by the camera's ida);
+/// `None` behind the camera or outside the input. The frustum's pixel grids are evenly spaced
+/// (`linspace(0, W − 1, fW)`), so the nearest ray is a rounding.
+pub fn frustum_cell(
+    pc: &Vec3,
+    cam: &LiftingCamera,
+    frustum: &Frustum,
+    final_dim: [usize; 2],
+) -> Option<(usize, usize)> {
+    if pc.z <= 1e-3 {
+        return None;
+    }
+    let q = cam.calib.k * pc;
+    let (u, v) = (q.x / q.z, q.y / q.z);
+    let ida = &cam.ida;
+    let ua = ida[(0, 0)] * u + ida[(0, 1)] * v + ida[(0, 3)];
+    let va = ida[(1, 0)] * u + ida[(1, 1)] * v + ida[(1, 3)];
+    let (h, w) = (final_dim[0] as f64, final_dim[1] as f64);
+    if !(ua >= -0.5 && ua < w - 0.5 && va >= -0.5 && va < h - 0.5) {
+        return None;
+    }
+    let (fh, fw) = (frustum.feat_h(), frustum.feat_w());
+    let step = |len: f64, n: usize| {
+        if n > 1 {
+            (len - 1.0) / (n - 1) as f64
+        } else {
+            1.0
+        }
+    };
+    let col = ((ua / step(w, fw)).round() as usize).min(fw - 1);
+    let row = ((va / step(h, fh)).round() as usize).min(fh - 1);
+    Some((row, col))
+}
+
 /// The nearest point of every cell of one camera: (camera depth, height above ground) per cell.
 pub fn nearest_points(
     points: &[[f32; 3]],
@@ -79,39 +114,15 @@ pub fn nearest_points(
     frustum: &Frustum,
     final_dim: [usize; 2],
 ) -> Vec<Option<(f64, f64)>> {
-    let (fh, fw) = (frustum.feat_h(), frustum.feat_w());
-    let mut best: Vec<Option<(f64, f64)>> = vec![None; fh * fw];
-    let [h, w] = final_dim;
-    let (w, h) = (w as f64, h as f64);
+    let fw = frustum.feat_w();
+    let mut best: Vec<Option<(f64, f64)>> = vec![None; frustum.pixels()];
     let e2c = cam.calib.ego2cam();
     let ground = cam.calib.ground();
-    let k = &cam.calib.k;
-    let ida = &cam.ida;
-    // The frustum's pixel grids are evenly spaced (linspace from 0 to W − 1).
-    let col_step = if fw > 1 {
-        (w - 1.0) / (fw - 1) as f64
-    } else {
-        1.0
-    };
-    let row_step = if fh > 1 {
-        (h - 1.0) / (fh - 1) as f64
-    } else {
-        1.0
-    };
     for p in points {
         let pc = transform_point(&e2c, &Vec3::new(p[0] as f64, p[1] as f64, p[2] as f64));
-        if pc.z <= 1e-3 {
+        let Some((row, col)) = frustum_cell(&pc, cam, frustum, final_dim) else {
             continue;
-        }
-        let q = k * pc;
-        let (u, v) = (q.x / q.z, q.y / q.z);
-        let ua = ida[(0, 0)] * u + ida[(0, 1)] * v + ida[(0, 3)];
-        let va = ida[(1, 0)] * u + ida[(1, 1)] * v + ida[(1, 3)];
-        if !(ua >= -0.5 && ua < w - 0.5 && va >= -0.5 && va < h - 0.5) {
-            continue;
-        }
-        let col = ((ua / col_step).round() as usize).min(fw - 1);
-        let row = ((va / row_step).round() as usize).min(fh - 1);
+        };
         let cell = &mut best[row * fw + col];
         if cell.is_none_or(|(d, _)| pc.z < d) {
             *cell = Some((pc.z, ground.signed_distance(&pc)));

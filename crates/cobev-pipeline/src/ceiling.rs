@@ -26,7 +26,7 @@ use cobev_eval::Protocol;
 use cobev_model::batch::SampleAugmentation;
 use cobev_model::config::DetectorConfig;
 use cobev_model::decode::{to_kitti, Detection, KittiExport};
-use cobev_model::depth_height_supervision::nearest_bin;
+use cobev_model::depth_height_supervision::{frustum_cell, nearest_bin};
 use cobev_model::frustum::Frustum;
 use cobev_model::lifting_geometry::{LiftingCamera, LiftingTransform};
 
@@ -90,25 +90,11 @@ impl GeometricOracle {
     /// The representable version of one box, or the reason it has none.
     fn snap(&self, b: &EgoBox, cam: &LiftingCamera, tf: &LiftingTransform) -> Snap {
         let pc = transform_point(&cam.calib.ego2cam(), &b.center);
-        if pc.z <= 1e-3 {
+        let Some((row, col)) = frustum_cell(&pc, cam, &self.frustum, self.cfg.frustum.final_dim)
+        else {
             return Snap::OutsideImage;
-        }
-        let q = cam.calib.k * pc;
-        let (u, v) = (q.x / q.z, q.y / q.z);
-        let ida = &cam.ida;
-        let ua = ida[(0, 0)] * u + ida[(0, 1)] * v + ida[(0, 3)];
-        let va = ida[(1, 0)] * u + ida[(1, 1)] * v + ida[(1, 3)];
-        let [h, w] = self.cfg.frustum.final_dim;
-        if !(ua >= -0.5 && ua < w as f64 - 0.5 && va >= -0.5 && va < h as f64 - 0.5) {
-            return Snap::OutsideImage;
-        }
-        let nearest = |grid: &[f64], x: f64| {
-            grid.iter()
-                .copied()
-                .min_by(|a, b| (a - x).abs().total_cmp(&(b - x).abs()))
-                .unwrap_or(x)
         };
-        let (uk, vm) = (nearest(&self.frustum.u, ua), nearest(&self.frustum.v, va));
+        let (uk, vm) = (self.frustum.u[col], self.frustum.v[row]);
         let mode = self.cfg.lifting.mode;
         let (d, hb) = (&self.cfg.frustum.depth, &self.cfg.frustum.height);
         let mut cands = Vec::new();
