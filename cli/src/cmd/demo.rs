@@ -171,6 +171,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 max_steps: None,
                 init_from: init,
                 deadline: Some(Instant::now() + Duration::from_secs_f64(minutes * 60.0)),
+                allow_config_change: false,
             },
         )?;
         println!(

@@ -18,6 +18,10 @@ pub struct Args {
     /// interruption).
     #[arg(long)]
     pub resume: bool,
+    /// With --resume: continue although the config changed in fields that alter the loss
+    /// trace (learning rate, batch size, augmentation, loss weights, ...).
+    #[arg(long, requires = "resume")]
+    pub allow_config_change: bool,
     /// Stop after this many optimizer steps in total (overrides `train.max_steps`).
     #[arg(long)]
     pub max_steps: Option<u64>,
@@ -58,6 +62,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         max_steps: a.max_steps,
         init_from: a.init_from.clone(),
         deadline,
+        allow_config_change: a.allow_config_change,
     };
     let s = match &a.teacher {
         Some(t) => cobev_pipeline::distill::train_student(&cfg, &run, t),

@@ -270,7 +270,66 @@ pub fn read_state(path: &Path) -> Result<CheckpointState> {
             format!("format `{}`, this build reads `{FORMAT}`", st.format),
         ));
     }
+    // A position past any real run would overflow the step arithmetic of a resume.
+    for (field, v) in [
+        ("global_step", st.global_step),
+        ("epoch", st.epoch as u64),
+        ("batch_in_epoch", st.batch_in_epoch as u64),
+    ] {
+        if v > MAX_POSITION {
+            return Err(PipelineError::Data(cobev_data::DataError::invalid(
+                &sp,
+                format!("`{field}` = {v}, allowed 0..={MAX_POSITION}"),
+            )));
+        }
+    }
+    if st.last_loss.is_some_and(|l| !l.is_finite()) {
+        return Err(PipelineError::Data(cobev_data::DataError::invalid(
+            &sp,
+            format!("`last_loss` = {:?}, expected a finite number", st.last_loss),
+        )));
+    }
     Ok(st)
+}
+
+/// The largest step, epoch or batch index a checkpoint may record (2^40: a million times
+/// more than any run of this toolkit takes).
+pub const MAX_POSITION: u64 = 1 << 40;
+
+/// Training-config fields a resumed run may change without changing its loss trace (run
+/// length, checkpoint and validation cadence, prefetching, evaluation, threads). `model` is
+/// compared on its own ([`check_config_ignoring`], [`TRACE_NEUTRAL_MODEL_KEYS`]).
+pub const TRACE_NEUTRAL_TRAIN_FIELDS: [&str; 10] = [
+    "train.max_steps",
+    "train.checkpoint_every_epochs",
+    "train.checkpoint_every_steps",
+    "train.val_every_epochs",
+    "train.prefetch",
+    "data.val",
+    "data.val_limit",
+    "eval",
+    "threads",
+    "model",
+];
+
+/// Model-config sections whose change leaves the loss trace as it is (names, box decoding).
+pub const TRACE_NEUTRAL_MODEL_KEYS: [&str; 2] = ["name", "decode"];
+
+/// The dotted paths at which `current` differs from `stored` in a way that changes a run's loss
+/// trace: every difference except under the `neutral` paths.
+pub fn trace_changes(
+    stored: &serde_json::Value,
+    current: &serde_json::Value,
+    neutral: &[&str],
+) -> Vec<String> {
+    json_diff(stored, current, usize::MAX)
+        .into_iter()
+        .filter(|p| {
+            !neutral.iter().any(|n| {
+                p == n || p.starts_with(&format!("{n}.")) || p.starts_with(&format!("{n}["))
+            })
+        })
+        .collect()
 }
 
 /// Checks that a checkpoint was made for `model_config`; the error lists the differing fields.
@@ -305,22 +364,27 @@ pub fn check_config_ignoring(
         }
         v
     };
+    let stored_fp = fingerprint(&state.model_config);
+    if stored_fp != state.config_hash {
+        return Err(PipelineError::checkpoint(
+            dir,
+            format!(
+                "state.json was edited: its config copy has fingerprint {stored_fp}, its \
+                 `config_hash` says {}",
+                state.config_hash
+            ),
+        ));
+    }
     let (stored, current) = (strip(&state.model_config), strip(model_config));
     if canonical_json(&stored) == canonical_json(&current) {
-        if fingerprint(&state.model_config) != state.config_hash {
-            return Err(PipelineError::checkpoint(
-                dir,
-                "state.json was edited: its config copy does not match its fingerprint",
-            ));
-        }
         return Ok(());
     }
     let diff = json_diff(&stored, &current, 12);
     Err(PipelineError::checkpoint(
         dir,
         format!(
-            "was made for another model config (fingerprint {} vs {}); differing fields: {}",
-            state.config_hash,
+            "was made for another model config (fingerprint {stored_fp}, this config's {}); \
+             differing fields: {}",
             fingerprint(model_config),
             diff.join(", ")
         ),
@@ -383,12 +447,49 @@ pub fn set_vars_strict(
             ),
         ));
     }
+    check_finite(tensors, source)?;
     for n in names {
         let var = &data[n];
         let t = tensors[n].to_dtype(var.dtype())?;
         var.set(&t)?;
     }
     Ok(())
+}
+
+/// NaN or Inf weights would run and detect nothing, without a word: an error naming the
+/// tensors that hold any.
+pub fn check_finite(tensors: &HashMap<String, Tensor>, source: &Path) -> Result<()> {
+    let mut names: Vec<&String> = tensors.keys().collect();
+    names.sort();
+    let mut bad = Vec::new();
+    for n in names {
+        let k = non_finite_count(&tensors[n])?;
+        if k > 0 {
+            bad.push(format!("`{n}` ({k} of {})", tensors[n].elem_count()));
+        }
+    }
+    if bad.is_empty() {
+        return Ok(());
+    }
+    let n = bad.len();
+    bad.truncate(10);
+    Err(PipelineError::checkpoint(
+        source,
+        format!(
+            "{n} weight tensor(s) hold NaN or Inf values: {}{}",
+            bad.join(", "),
+            if n > 10 { ", …" } else { "" }
+        ),
+    ))
+}
+
+/// How many values of `t` are NaN or ±Inf.
+fn non_finite_count(t: &Tensor) -> Result<usize> {
+    let v = t
+        .flatten_all()?
+        .to_dtype(candle_core::DType::F64)?
+        .to_vec1::<f64>()?;
+    Ok(v.iter().filter(|x| !x.is_finite()).count())
 }
 
 /// Restores the optimizer from checkpoint `dir` with state `state`.
@@ -556,6 +657,98 @@ mod tests {
         let same: serde_json::Value =
             serde_json::from_str(r#"{"name": "a", "grid": {"y": 2, "x": 1}}"#).unwrap();
         check_config(&ck, &st, &same).unwrap();
+    }
+
+    #[test]
+    fn tampered_or_impossible_states_are_errors_naming_the_field() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = serde_json::json!({"grid": {"x": 1}});
+        let ck = dir.path().join("ck");
+        let edit = |f: &dyn Fn(&mut serde_json::Value)| {
+            let mut v = serde_json::to_value(state(&cfg)).unwrap();
+            f(&mut v);
+            std::fs::write(ck.join(STATE_FILE), v.to_string()).unwrap();
+        };
+        save(&ck, &model(0), None, &state(&cfg)).unwrap();
+        edit(&|v| v["global_step"] = serde_json::json!(1u64 << 63));
+        let e = read_state(&ck).unwrap_err().to_string();
+        assert!(
+            e.contains("state.json") && e.contains("`global_step` = 9223372036854775808"),
+            "{e}"
+        );
+        edit(&|v| v["epoch"] = serde_json::json!(u64::MAX));
+        let e = read_state(&ck).unwrap_err().to_string();
+        assert!(e.contains("`epoch`") && e.contains("allowed 0..="), "{e}");
+        // The config copy edited (the hash left as it was): named as an edit, with both
+        // fingerprints, which differ.
+        edit(&|v| v["model_config"]["grid"]["x"] = serde_json::json!(2));
+        let st = read_state(&ck).unwrap();
+        let e = check_config(&ck, &st, &serde_json::json!({"grid": {"x": 2}}))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("was edited"), "{e}");
+        assert!(
+            e.contains(&fingerprint(&st.model_config)) && e.contains(&st.config_hash),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn non_finite_weights_are_refused_at_load() {
+        let dir = tempfile::tempdir().unwrap();
+        let ck = dir.path().join("ck");
+        let vm = model(0);
+        let bad = Tensor::from_vec(
+            vec![
+                1.0f32,
+                f32::NAN,
+                2.0,
+                3.0,
+                f32::INFINITY,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+            ],
+            (3, 4),
+            &Device::Cpu,
+        )
+        .unwrap();
+        vm.data().lock().unwrap()["l1.weight"].set(&bad).unwrap();
+        save(&ck, &vm, None, &state(&serde_json::json!({}))).unwrap();
+        let target = model(1);
+        let before = varmap_tensors(&target)["l1.weight"]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let e = load_model(&ck, &target).unwrap_err().to_string();
+        assert!(
+            e.contains("model.safetensors") && e.contains("`l1.weight` (2 of 12)"),
+            "{e}"
+        );
+        let after = varmap_tensors(&target)["l1.weight"]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert_eq!(before, after, "nothing is set");
+    }
+
+    #[test]
+    fn trace_changes_skip_the_neutral_fields() {
+        let a = serde_json::json!({"train": {"lr": 1, "max_steps": 4, "prefetch": 2},
+            "data": {"train": {"root": "x"}, "val_limit": 3}, "model": "m.json"});
+        let b = serde_json::json!({"train": {"lr": 2, "max_steps": 9},
+            "data": {"train": {"root": "y"}, "val_limit": 5}, "model": {"inline": true}});
+        assert_eq!(
+            trace_changes(&a, &b, &TRACE_NEUTRAL_TRAIN_FIELDS),
+            vec!["data.train.root".to_string(), "train.lr".to_string()]
+        );
+        assert!(trace_changes(&a, &a, &[]).is_empty());
     }
 
     #[test]

@@ -96,6 +96,8 @@ pub struct BundleInfo {
     /// `f32` or `f16`.
     pub dtype: String,
     pub source_checkpoint: String,
+    /// [`checkpoint::fingerprint`] of `model.json`'s config: loading checks it, so an edited
+    /// model.json (or bundle.json) is noticed.
     pub config_hash: String,
     pub folded: Vec<FoldPair>,
     /// BatchNorms kept as they are (prefixes).
@@ -275,7 +277,7 @@ pub fn export(
     opts: &ExportOptions,
     out: &Path,
 ) -> Result<BundleInfo> {
-    let (vm, det, state) = crate::model::from_checkpoint(ckpt, cfg)?;
+    let (vm, det, _state) = crate::model::from_checkpoint(ckpt, cfg)?;
     let pairs = fold_pairs(&det, &vm)?;
     let mut tensors = varmap_tensors(&vm);
     let src = tensors.clone();
@@ -303,7 +305,7 @@ pub fn export(
         format: BUNDLE_FORMAT.into(),
         dtype: if opts.f16 { "f16" } else { "f32" }.into(),
         source_checkpoint: checkpoint::resolve(ckpt)?.display().to_string(),
-        config_hash: state.config_hash.clone(),
+        config_hash: checkpoint::fingerprint(&config_value(cfg)?),
         folded: pairs,
         unfolded_batchnorms: unfolded,
         camera: opts.camera.as_ref().map(CameraSpec::from_calib),
@@ -370,6 +372,11 @@ pub struct Bundle {
     pub detector: Detector,
 }
 
+/// A config as the JSON value its fingerprint is taken of.
+fn config_value(cfg: &DetectorConfig) -> Result<serde_json::Value> {
+    serde_json::to_value(cfg).map_err(|e| PipelineError::invalid(format!("model config: {e}")))
+}
+
 /// Loads a bundle (see the module docs): strict on names and shapes, like checkpoints.
 pub fn load_bundle(dir: &Path) -> Result<Bundle> {
     let info_path = dir.join(BUNDLE_INFO);
@@ -397,9 +404,21 @@ pub fn load_bundle(dir: &Path) -> Result<Bundle> {
         ));
     }
     let model = DetectorConfig::from_json_file(dir.join(BUNDLE_MODEL))?;
+    let hash = checkpoint::fingerprint(&config_value(&model)?);
+    if hash != info.config_hash {
+        return Err(PipelineError::checkpoint(
+            &info_path,
+            format!(
+                "`config_hash` {} does not match {BUNDLE_MODEL} (fingerprint {hash}): one of \
+                 them was edited after the export",
+                info.config_hash
+            ),
+        ));
+    }
     let (vm, det) = crate::model::build(&model, 0)?;
     let wpath = dir.join(BUNDLE_WEIGHTS);
     let file = load_tensors(&wpath)?;
+    checkpoint::check_finite(&file, &wpath)?;
     // Rebuild the checkpoint-shaped map: folded convs, unit-scale BatchNorms with the bias.
     let mut full: HashMap<String, Tensor> = file
         .iter()
@@ -831,9 +850,28 @@ mod tests {
         // A weights file missing a folded bias is named.
         let wp = out.join(BUNDLE_WEIGHTS);
         let mut w = load_tensors(&wp).unwrap();
-        w.remove("backbone.img_backbone.conv1.bias");
+        let bias = w.remove("backbone.img_backbone.conv1.bias").unwrap();
         candle_core::safetensors::save(&w, &wp).unwrap();
         let e = load_bundle(&out).err().unwrap().to_string();
         assert!(e.contains("backbone.img_backbone.conv1.bias"), "{e}");
+        // NaN weights are refused, naming the tensor.
+        let nan = (bias.zeros_like().unwrap() / 0.0).unwrap();
+        w.insert("backbone.img_backbone.conv1.bias".into(), nan);
+        candle_core::safetensors::save(&w, &wp).unwrap();
+        let e = load_bundle(&out).err().unwrap().to_string();
+        assert!(
+            e.contains("NaN or Inf") && e.contains("backbone.img_backbone.conv1.bias"),
+            "{e}"
+        );
+        // An edited model.json no longer matches the recorded hash.
+        let mp = out.join(BUNDLE_MODEL);
+        let mut edited = cfg.clone();
+        edited.decode.score_threshold = 0.5;
+        std::fs::write(&mp, edited.to_json()).unwrap();
+        let e = load_bundle(&out).err().unwrap().to_string();
+        assert!(
+            e.contains("bundle.json") && e.contains("config_hash"),
+            "{e}"
+        );
     }
 }

@@ -190,6 +190,9 @@ pub struct TrainRun {
     pub init_from: Option<PathBuf>,
     /// Wall-clock budget: stop with a checkpoint after the step that passes it.
     pub deadline: Option<std::time::Instant>,
+    /// `--allow-config-change`: resume although the config changed in fields that alter the
+    /// loss trace.
+    pub allow_config_change: bool,
 }
 
 /// `cobev train`: trains the detector of `cfg` (see the `train` module for the loop).
@@ -309,6 +312,7 @@ pub(crate) fn run_spec(
         progress: run.progress,
         deadline: run.deadline,
         ignore_keys: crate::config::NOT_IN_WEIGHTS.to_vec(),
+        allow_config_change: run.allow_config_change,
     }
 }
 

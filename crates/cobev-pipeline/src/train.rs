@@ -196,9 +196,13 @@ pub struct RunSpec {
     /// budget (the demo). The stopping step then depends on the machine's speed; the steps
     /// themselves do not.
     pub deadline: Option<Instant>,
-    /// Top-level model-config sections a resumed run may change (see
-    /// [`checkpoint::check_config_ignoring`]).
+    /// Top-level model-config sections that do not change what the weights mean (see
+    /// [`checkpoint::check_config_ignoring`]): a resumed run may change them with
+    /// `allow_config_change`.
     pub ignore_keys: Vec<&'static str>,
+    /// Resume even when the config changed in fields that alter the loss trace (learning
+    /// rate, batch size, augmentation, loss weights, ...); without it such a resume is refused.
+    pub allow_config_change: bool,
 }
 
 /// What a run did.
@@ -236,6 +240,59 @@ fn scalar(t: &Tensor) -> Result<f64> {
     Ok(t.to_dtype(candle_core::DType::F64)?
         .sum_all()?
         .to_scalar::<f64>()?)
+}
+
+/// A resume continues the uninterrupted run's trace only with the settings that made it: the
+/// differences between the checkpoint's configs and the run's that would change it are an
+/// error (a warning with `allow_config_change`).
+fn check_trace_unchanged(
+    dir: &Path,
+    st: &checkpoint::CheckpointState,
+    run: &RunSpec,
+) -> Result<()> {
+    let mut changed: Vec<String> = checkpoint::trace_changes(
+        &st.model_config,
+        &run.model_config,
+        &checkpoint::TRACE_NEUTRAL_MODEL_KEYS,
+    )
+    .into_iter()
+    .map(|p| format!("model.{p}"))
+    .collect();
+    if st.train_config.is_null() {
+        tracing::warn!(
+            "{}: the checkpoint stores no training config; its learning rate, batch size and \
+             augmentation cannot be compared with this run's",
+            dir.display()
+        );
+    } else {
+        changed.extend(checkpoint::trace_changes(
+            &st.train_config,
+            &run.train_config,
+            &checkpoint::TRACE_NEUTRAL_TRAIN_FIELDS,
+        ));
+    }
+    if changed.is_empty() {
+        return Ok(());
+    }
+    let n = changed.len();
+    changed.truncate(12);
+    let list = format!("{}{}", changed.join(", "), if n > 12 { ", …" } else { "" });
+    if run.allow_config_change {
+        tracing::warn!(
+            "resuming {} with a changed config ({list}): the loss trace differs from an \
+             uninterrupted run's",
+            dir.display()
+        );
+        return Ok(());
+    }
+    Err(PipelineError::checkpoint(
+        dir,
+        format!(
+            "--resume: the config changed since this checkpoint in {n} field(s) that alter the \
+             loss trace: {list}; restore them, or pass --allow-config-change to continue with \
+             the new values"
+        ),
+    ))
 }
 
 /// Trains `model` (whose variables live in `varmap`) on `loader`. `validate(model, epoch, step)`
@@ -294,6 +351,7 @@ where
         (true, Some(dir)) => {
             let st = checkpoint::read_state(&dir)?;
             checkpoint::check_config_ignoring(&dir, &st, &run.model_config, &run.ignore_keys)?;
+            check_trace_unchanged(&dir, &st, run)?;
             if st.seed != opts.seed {
                 tracing::warn!(
                     "resuming with the checkpoint's seed {} (the config says {})",

@@ -126,6 +126,7 @@ fn spec(dir: &Path, resume: bool, hidden: usize) -> RunSpec {
         progress: false,
         deadline: None,
         ignore_keys: Vec::new(),
+        allow_config_change: false,
     }
 }
 
@@ -436,4 +437,37 @@ fn a_deadline_stops_with_a_checkpoint() {
     let s = train(&m, &varmap, Arc::new(data(40)), &opts(), &spec, val).unwrap();
     assert_eq!(s.global_step, 1);
     assert_eq!(checkpoint::list(dir.path()).unwrap().len(), 1);
+}
+
+#[test]
+fn resume_refuses_config_changes_that_alter_the_trace_unless_allowed() {
+    let dir = tempfile::tempdir().unwrap();
+    let go = |max_steps: u64, train_config: serde_json::Value, allow: bool| {
+        let o = TrainOptions {
+            max_steps: Some(max_steps),
+            ..opts()
+        };
+        let vm = VarMap::new();
+        let m = Mlp::new(&vm, 5, 16);
+        let resume = checkpoint::latest(dir.path()).unwrap().is_some();
+        let spec = RunSpec {
+            train_config,
+            allow_config_change: allow,
+            ..spec(dir.path(), resume, 16)
+        };
+        train(&m, &vm, Arc::new(data(40)), &o, &spec, val).map(|s| s.global_step)
+    };
+    let cfg = |lr: f64, max_steps: u64| serde_json::json!({"train": {"lr": lr, "max_steps": max_steps, "checkpoint_every_steps": 4}});
+    assert_eq!(go(4, cfg(0.02, 4), false).unwrap(), 4);
+    // A longer run of the same config is a resume like any other.
+    assert_eq!(go(8, cfg(0.02, 8), false).unwrap(), 8);
+    // Another learning rate is refused, naming the field; nothing is written.
+    let before = checkpoint::list(dir.path()).unwrap();
+    let e = go(12, cfg(0.05, 12), false).unwrap_err().to_string();
+    assert!(
+        e.contains("train.lr") && e.contains("--allow-config-change"),
+        "{e}"
+    );
+    assert_eq!(checkpoint::list(dir.path()).unwrap(), before);
+    assert_eq!(go(12, cfg(0.05, 12), true).unwrap(), 12);
 }
