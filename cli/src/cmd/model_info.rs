@@ -1,10 +1,11 @@
 //! `cobev model-info`: parameter counts of a detector config, per module, computed without
-//! allocating the weights.
+//! allocating the weights, and the activation estimate its validation bounds.
 
 use std::path::PathBuf;
 
 use cobev_model::config::DetectorConfig;
 use cobev_model::detector::module_report;
+use cobev_model::memory::gib;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -43,5 +44,15 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
     }
     println!("{:<46} {:>12} {:>11}", "total", total, millions(total));
+    let mem = cobev_model::memory::MemoryEstimate::of(&cfg);
+    println!("\nactivation estimate per sample (f32, forward):");
+    for (stage, bytes) in &mem.stages {
+        println!("  {:<44} {:>12}", stage, gib(*bytes));
+    }
+    println!("  {:<44} {:>12}", "total", gib(mem.per_sample()));
+    println!(
+        "  training step, batch 4 (3 × forward + 4 f32 per weight): {}",
+        gib(mem.training(4, total))
+    );
     Ok(())
 }

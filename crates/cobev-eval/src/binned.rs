@@ -98,6 +98,12 @@ pub struct BinSpec {
     pub max_centre: Option<f64>,
 }
 
+/// Allowed bin widths (m).
+pub const MIN_WIDTH: f64 = 1e-3;
+pub const MAX_WIDTH: f64 = 1e4;
+/// Allowed |min_centre|, |max_centre| (m).
+pub const MAX_CENTRE: f64 = 1e6;
+
 /// At most this many bins (a guard against a tiny width).
 pub const MAX_BINS: usize = 2000;
 
@@ -123,18 +129,25 @@ impl BinSpec {
     }
 
     pub fn validate(&self) -> Result<()> {
-        if !(self.width.is_finite() && self.width > 0.0) {
+        // A width so small that v / width saturates the bin index would put every value in
+        // one bin; ranges and camera heights are metres, so a millimetre is the floor.
+        if !(MIN_WIDTH..=MAX_WIDTH).contains(&self.width) {
             return Err(EvalError::config(
                 "width",
-                format!("{} is outside (0, ∞)", self.width),
+                format!("{} is outside [{MIN_WIDTH}, {MAX_WIDTH}] m", self.width),
             ));
         }
         for (f, v) in [
             ("min_centre", self.min_centre),
             ("max_centre", self.max_centre),
         ] {
-            if v.is_some_and(|v| !v.is_finite()) {
-                return Err(EvalError::config(f, "must be finite"));
+            if let Some(v) = v {
+                if !(v.is_finite() && v.abs() <= MAX_CENTRE) {
+                    return Err(EvalError::config(
+                        f,
+                        format!("{v} is outside [-{MAX_CENTRE}, {MAX_CENTRE}] m"),
+                    ));
+                }
             }
         }
         if let (Some(a), Some(b)) = (self.min_centre, self.max_centre) {
@@ -659,5 +672,37 @@ mod tests {
         }
         .validate()
         .is_err());
+    }
+
+    #[test]
+    fn a_width_that_would_saturate_the_bin_index_is_refused() {
+        // 1e-300 made every value's index i64::MAX: one bin holding everything.
+        for w in [1e-300, 1e-4, 1e5, f64::NAN, f64::INFINITY, -1.0] {
+            let e = BinSpec {
+                width: w,
+                ..BinSpec::range()
+            }
+            .validate()
+            .unwrap_err()
+            .to_string();
+            assert!(
+                e.contains("width") && e.contains("[0.001, 10000]"),
+                "{w}: {e}"
+            );
+        }
+        let e = BinSpec {
+            max_centre: Some(1e300),
+            ..BinSpec::range()
+        }
+        .validate()
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("max_centre") && e.contains("1000000"), "{e}");
+        BinSpec {
+            width: 1e-3,
+            ..BinSpec::height()
+        }
+        .validate()
+        .unwrap();
     }
 }

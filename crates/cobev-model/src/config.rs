@@ -1012,6 +1012,28 @@ impl DetectorConfig {
                 "1 to 8 z cells (volume reduction's three stride-2 convs must reach 1)",
             ));
         }
+        let mem = crate::memory::MemoryEstimate::of(self);
+        if mem.per_sample() > crate::memory::MAX_SAMPLE_BYTES {
+            let (stage, bytes) = mem.largest();
+            let field = match stage {
+                "backbone" => "frustum.final_dim",
+                "image_neck" => "image_neck.out_channels",
+                "depth_height_net" => "lifting.mid_channels",
+                _ => "grid",
+            };
+            return Err(ConfigError::new(
+                field,
+                format!(
+                    "a forward pass of about {} per sample ({stage}: {})",
+                    crate::memory::gib(mem.per_sample()),
+                    crate::memory::gib(bytes)
+                ),
+                format!(
+                    "at most {} per sample (a smaller grid, input or width)",
+                    crate::memory::gib(crate::memory::MAX_SAMPLE_BYTES)
+                ),
+            ));
+        }
         if self.grid.x_bound[2] != self.grid.y_bound[2] {
             return Err(ConfigError::new(
                 "grid.y_bound",
@@ -1205,5 +1227,23 @@ mod tests {
             m.contains("\"constructoin_vehicle\"") && m.contains("car, truck"),
             "{m}"
         );
+    }
+
+    /// Issue 12: a 4096 × 4096 grid passed validation and aborted on an allocation.
+    #[test]
+    fn a_config_that_cannot_fit_is_refused_with_its_estimate() {
+        let mut c = DetectorConfig::default();
+        c.grid.x_bound = [0.0, 409.6, 0.1];
+        c.grid.y_bound = [-204.8, 204.8, 0.1];
+        let e = c.validate().unwrap_err();
+        assert_eq!(e.field, "grid");
+        let m = e.to_string();
+        assert!(
+            m.contains("GiB per sample") && m.contains("at most 64.00 GiB"),
+            "{m}"
+        );
+        let mut c = DetectorConfig::default();
+        c.frustum.final_dim = [8192, 8192];
+        assert_eq!(c.validate().unwrap_err().field, "frustum.final_dim");
     }
 }

@@ -44,6 +44,7 @@ pub mod image_norm;
 pub mod lidar_branch;
 pub mod lifting_geometry;
 pub mod losses;
+pub mod memory;
 pub mod neck;
 pub mod nn;
 pub mod param_count;

@@ -566,7 +566,7 @@ impl Conv2dOp {
         b: Option<(&CpuStorage, &Layout)>,
     ) -> Result<(CpuStorage, Shape)> {
         let bias = b.map(|(s, l)| slice::<T>(s, l)).transpose()?;
-        let y = kernels::forward(&self.0, slice::<T>(x.0, x.1)?, slice::<T>(w.0, w.1)?, bias);
+        let y = kernels::forward(&self.0, slice::<T>(x.0, x.1)?, slice::<T>(w.0, w.1)?, bias)?;
         Ok((storage(y), out_shape(&self.0)))
     }
 
@@ -666,7 +666,7 @@ impl CustomOp2 for Conv2dGradInput {
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         dispatch!(s1, self.name(), |T| {
-            let dx = kernels::grad_input(&self.0, slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
+            let dx = kernels::grad_input(&self.0, slice::<T>(s1, l1)?, slice::<T>(s2, l2)?)?;
             Ok((storage(dx), in_shape(&self.0)))
         })
     }
@@ -704,7 +704,7 @@ impl ConvTranspose2dOp {
         w: (&CpuStorage, &Layout),
         b: Option<(&CpuStorage, &Layout)>,
     ) -> Result<(CpuStorage, Shape)> {
-        let mut y = kernels::grad_input(&self.0, slice::<T>(x.0, x.1)?, slice::<T>(w.0, w.1)?);
+        let mut y = kernels::grad_input(&self.0, slice::<T>(x.0, x.1)?, slice::<T>(w.0, w.1)?)?;
         if let Some((s, l)) = b {
             add_channel_bias(&mut y, slice::<T>(s, l)?, self.0.h * self.0.w);
         }

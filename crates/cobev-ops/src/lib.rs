@@ -3,6 +3,7 @@
 //!
 //! All ops run on the CPU (f32 for training, f64 for gradient checks).
 
+pub mod alloc;
 pub mod channel_affine;
 pub mod conv2d;
 pub mod conv3d;

@@ -325,9 +325,9 @@ fn forward_kernel<T: WithDType>(
     ctx: &[T],
     plans: &[Arc<PoolingPlan>],
     s: Shapes,
-) -> Vec<T> {
+) -> Result<Vec<T>> {
     let (c, nv) = (s.c, s.voxels);
-    let mut out = vec![T::zero(); s.b * c * nv];
+    let mut out = crate::alloc::filled(s.b * c * nv, T::zero())?;
     for (b, plan) in plans.iter().enumerate() {
         let prob_b = &prob[b * s.v * s.bins * s.p..(b + 1) * s.v * s.bins * s.p];
         let ctx_cl = to_channels_last(
@@ -370,7 +370,7 @@ fn forward_kernel<T: WithDType>(
             },
         );
     }
-    out
+    Ok(out)
 }
 
 /// Returns `[grad_prob (B·V·bins·P) | grad_ctx (B·V·C·P)]` in one buffer.
@@ -380,11 +380,11 @@ fn backward_kernel<T: WithDType>(
     ctx: &[T],
     plans: &[Arc<PoolingPlan>],
     s: Shapes,
-) -> Vec<T> {
+) -> Result<Vec<T>> {
     let (c, nv) = (s.c, s.voxels);
     let n_prob = s.v * s.bins * s.p;
     let n_ctx = s.v * c * s.p;
-    let mut out = vec![T::zero(); s.b * (n_prob + n_ctx)];
+    let mut out = crate::alloc::filled(s.b * (n_prob + n_ctx), T::zero())?;
     let (gp_all, gc_all) = out.split_at_mut(s.b * n_prob);
     for (b, plan) in plans.iter().enumerate() {
         let prob_b = &prob[b * n_prob..(b + 1) * n_prob];
@@ -461,7 +461,7 @@ fn backward_kernel<T: WithDType>(
                 }
             });
     }
-    out
+    Ok(out)
 }
 
 struct PoolFwd {
@@ -488,13 +488,13 @@ impl CustomOp2 for PoolFwd {
                 contiguous_slice(s2, l2, "ctx")?,
                 &self.plans,
                 s,
-            )),
+            )?),
             (CpuStorage::F64(_), CpuStorage::F64(_)) => CpuStorage::F64(forward_kernel::<f64>(
                 contiguous_slice(s1, l1, "prob")?,
                 contiguous_slice(s2, l2, "ctx")?,
                 &self.plans,
                 s,
-            )),
+            )?),
             _ => bail!("voxel pooling supports f32 and f64 inputs of the same dtype"),
         };
         Ok((out, Shape::from((s.b, s.c, s.voxels))))
@@ -553,7 +553,7 @@ impl CustomOp3 for PoolBwd {
                     contiguous_slice(s3, l3, "ctx")?,
                     &self.plans,
                     s,
-                ))
+                )?)
             }
             (CpuStorage::F64(_), CpuStorage::F64(_), CpuStorage::F64(_)) => {
                 CpuStorage::F64(backward_kernel::<f64>(
@@ -562,7 +562,7 @@ impl CustomOp3 for PoolBwd {
                     contiguous_slice(s3, l3, "ctx")?,
                     &self.plans,
                     s,
-                ))
+                )?)
             }
             _ => bail!("voxel pooling backward supports f32 and f64 of one dtype"),
         };

@@ -28,10 +28,42 @@ use crate::train::{BatchLoader, Losses, TrainModel};
 
 /// A detector with seeded weights (a pure function of `seed` and the parameter names).
 pub fn build(cfg: &DetectorConfig, seed: u64) -> Result<(VarMap, Detector)> {
+    let est = cobev_model::memory::MemoryEstimate::of(cfg);
+    check_memory(
+        est.inference(1),
+        &format!("a forward pass of `{}`", cfg.name),
+    )?;
     let vm = VarMap::new();
     let vb = seeded_var_builder(&vm, seed, DType::F32, &Device::Cpu);
     let det = Detector::new(cfg.clone(), vb)?;
     Ok((vm, det))
+}
+
+/// Refuses work whose estimated memory (`cobev_model::memory`) exceeds what this machine has
+/// available, before anything large is allocated: candle aborts on a failed allocation.
+pub fn check_memory(need: u64, what: &str) -> Result<()> {
+    check_memory_against(need, available_memory(), what)
+}
+
+fn check_memory_against(need: u64, available: Option<u64>, what: &str) -> Result<()> {
+    use cobev_model::memory::gib;
+    match available {
+        Some(avail) if need > avail => Err(crate::PipelineError::invalid(format!(
+            "{what} needs about {} (the config's activation estimate), more than the {} this \
+             machine has available: use a smaller batch, input, grid or width",
+            gib(need),
+            gib(avail)
+        ))),
+        _ => Ok(()),
+    }
+}
+
+/// `MemAvailable` of /proc/meminfo (Linux); `None` where it cannot be read.
+fn available_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    kb.checked_mul(1024)
 }
 
 /// A detector with the weights of checkpoint `path` (a checkpoint folder or a file in it),
@@ -327,5 +359,24 @@ impl Predictor for DetectorPredictor<'_> {
             .zip(frames)
             .map(|(d, f)| to_kitti(d, &names, &f.original_calib, &self.export))
             .collect())
+    }
+}
+
+#[cfg(test)]
+mod memory_tests {
+    use super::*;
+
+    #[test]
+    fn work_that_does_not_fit_is_refused_with_both_figures() {
+        let e = check_memory_against(3 << 30, Some(1 << 30), "a training step of batch 4")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("batch 4") && e.contains("3.00 GiB") && e.contains("1.00 GiB"),
+            "{e}"
+        );
+        check_memory_against(1 << 30, Some(3 << 30), "x").unwrap();
+        check_memory_against(u64::MAX, None, "x").unwrap();
+        assert!(available_memory().is_none_or(|m| m > 0));
     }
 }

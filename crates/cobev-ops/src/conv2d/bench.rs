@@ -356,10 +356,10 @@ pub fn time_passes(s: &ConvShape, reps: usize) -> Result<[f64; 3]> {
     let mut best = [f64::INFINITY; 3];
     for _ in 0..reps + 1 {
         let t = Instant::now();
-        std::hint::black_box(kernels::forward(&g, &x, &w, None));
+        let _ = std::hint::black_box(kernels::forward(&g, &x, &w, None));
         best[0] = best[0].min(t.elapsed().as_secs_f64());
         let t = Instant::now();
-        std::hint::black_box(kernels::grad_input(&g, &dy, &w));
+        let _ = std::hint::black_box(kernels::grad_input(&g, &dy, &w));
         best[1] = best[1].min(t.elapsed().as_secs_f64());
         let t = Instant::now();
         std::hint::black_box(kernels::grad_weight(&g, &x, &dy));

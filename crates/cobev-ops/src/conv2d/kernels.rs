@@ -121,12 +121,17 @@ fn tile_range(t: usize, tile: usize, pixels: usize) -> (usize, usize) {
 }
 
 /// `y = conv(x, w) (+ bias)`, `[n, o, oh, ow]`.
-pub(crate) fn forward<T: Float>(g: &Geom, x: &[T], w: &[T], bias: Option<&[T]>) -> Vec<T> {
+pub(crate) fn forward<T: Float>(
+    g: &Geom,
+    x: &[T],
+    w: &[T],
+    bias: Option<&[T]>,
+) -> candle_core::Result<Vec<T>> {
     let (p, kg, og, cg) = (g.out_pixels(), g.kg(), g.og(), g.cg());
     let img = g.c * g.in_pixels();
-    let mut y = vec![T::ZERO; g.n * g.o * p];
+    let mut y = crate::alloc::filled(g.n * g.o * p, T::ZERO)?;
     if y.is_empty() {
-        return y;
+        return Ok(y);
     }
     let target = if g.pointwise() {
         POINTWISE_TILE
@@ -172,7 +177,7 @@ pub(crate) fn forward<T: Float>(g: &Geom, x: &[T], w: &[T], bias: Option<&[T]>) 
             }
         })
     });
-    y
+    Ok(y)
 }
 
 /// Input channels per grad-input work item: a divisor of `c/groups`, small enough to give each
@@ -191,16 +196,16 @@ fn channel_block(cg: usize, taps: usize, other_items: usize) -> usize {
 }
 
 /// `dx = ∂(Σ y·dy)/∂x`, `[n, c, h, w]`; `dy` is `[n, o, oh, ow]`.
-pub(crate) fn grad_input<T: Float>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
+pub(crate) fn grad_input<T: Float>(g: &Geom, dy: &[T], w: &[T]) -> candle_core::Result<Vec<T>> {
     let (p, kg, og, cg) = (g.out_pixels(), g.kg(), g.og(), g.cg());
     let (plane, taps) = (g.in_pixels(), g.kh * g.kw);
-    let mut dx = vec![T::ZERO; g.n * g.c * plane];
+    let mut dx = crate::alloc::filled(g.n * g.c * plane, T::ZERO)?;
     if dx.is_empty() {
-        return dx;
+        return Ok(dx);
     }
     if g.pointwise() {
         pointwise_grad_input(g, dy, w, &mut dx);
-        return dx;
+        return Ok(dx);
     }
     let cb = channel_block(cg, taps, g.n * g.groups);
     let bpg = cg / cb;
@@ -233,7 +238,7 @@ pub(crate) fn grad_input<T: Float>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
                 }
             });
         });
-    dx
+    Ok(dx)
 }
 
 /// Grad-input of a pointwise conv: `dX_g[:, tile] = W_gᵀ · dY_g[:, tile]` straight into `dx`,
