@@ -221,4 +221,32 @@ fn commands_never_destroy_or_mix_outputs() {
         s(&foreign),
     ]);
     assert!(err.contains("todo.md"), "{err}");
+
+    // perturb: refused before the sweep into a folder of other files; its own output is
+    // replaced. (The corrupt val image above is the 4th: 2 frames stay clear of it.)
+    let perturb = |out: &Path| {
+        vec![
+            "perturb".to_string(),
+            "--checkpoint".into(),
+            s(&t.ckpt).into(),
+            "--config".into(),
+            s(&t.config).into(),
+            "--focal".into(),
+            "--limit".into(),
+            "2".into(),
+            "--out".into(),
+            s(out).into(),
+            "--quiet".into(),
+        ]
+    };
+    let args = perturb(&foreign);
+    let err = fails(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(err.contains("todo.md") && err.contains("--force"), "{err}");
+    assert_eq!(files(&foreign), ["todo.md"]);
+    let pd = t.root.join("perturb");
+    for _ in 0..2 {
+        let args = perturb(&pd);
+        ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    }
+    assert_eq!(files(&pd), ["robustness.json", "robustness.txt"]);
 }

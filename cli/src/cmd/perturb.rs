@@ -33,14 +33,20 @@ pub struct Args {
     /// Only the first N frames of the split.
     #[arg(long)]
     pub limit: Option<usize>,
-    /// Folder for robustness.json and robustness.txt.
+    /// Folder for robustness.json and robustness.txt: empty, or a previous output of
+    /// `cobev perturb`.
     #[arg(long, default_value = "runs/perturb")]
     pub out: PathBuf,
+    /// Write into --out even if it holds other files (a previous table is replaced).
+    #[arg(long)]
+    pub force: bool,
     #[arg(long)]
     pub quiet: bool,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    // Before the sweep, not after it: a refused folder costs nothing.
+    cobev_pipeline::outdir::PERTURB.check(&a.out, a.force)?;
     let cfg = TrainConfig::from_file(&a.config)?;
     let opts = SweepOptions {
         conditions: conditions(a.focal, a.roll, a.pitch),

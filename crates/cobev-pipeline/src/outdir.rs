@@ -174,6 +174,14 @@ pub const EVAL_CHECKPOINT: Owned<'static> = Owned {
     dirs: &[("pred", "txt")],
 };
 
+/// `cobev perturb`: the robustness table.
+pub const PERTURB: Owned<'static> = Owned {
+    command: "perturb",
+    files: &["robustness.json", "robustness.txt"],
+    extensions: &[],
+    dirs: &[],
+};
+
 /// `cobev infer`: `<stem>.txt` and `<stem>.png` per image.
 pub const INFER: Owned<'static> = Owned {
     command: "infer",
