@@ -186,6 +186,35 @@ impl Source {
         Ok(s)
     }
 
+    /// The files a frame's calibration is read from (intrinsics, extrinsics, ground plane), for
+    /// errors about its geometry.
+    pub fn calib_files(&self, id: &str) -> Vec<PathBuf> {
+        let files = match self {
+            Source::Dair(d) => [d.intrinsic_path(id), d.extrinsic_path(id)]
+                .into_iter()
+                .collect::<Result<Vec<_>>>(),
+            Source::Rope3d(d) => [d.calib_path(id), d.denorm_path(id)]
+                .into_iter()
+                .collect::<Result<Vec<_>>>(),
+            Source::Kitti(d) => Ok(vec![d.calib_path(id)]),
+        };
+        files.unwrap_or_default()
+    }
+
+    /// `frame {id} ({calibration files})`: the start of an error about a frame's geometry.
+    pub fn describe_frame(&self, id: &str) -> String {
+        let files: Vec<String> = self
+            .calib_files(id)
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect();
+        if files.is_empty() {
+            format!("frame {id}")
+        } else {
+            format!("frame {id} (calibration {})", files.join(", "))
+        }
+    }
+
     /// The dense depth map file of a frame, where the layout has one (DAIR and KITTI exports:
     /// `depth/{id}.png` beside `image`); `None` for Rope3D.
     pub fn depth_map_path(&self, id: &str) -> Option<PathBuf> {

@@ -441,7 +441,8 @@ impl EvalConfig {
                 format!("not an evaluation config: {e}"),
             ))
         })?;
-        cfg.validate()?;
+        cfg.validate()
+            .map_err(|e| EvalError::Data(cobev_data::DataError::invalid(path, e.to_string())))?;
         Ok(cfg)
     }
 

@@ -220,7 +220,10 @@ impl SampleLoader {
             .map(|&i| {
                 let (s, a) = self.sample(i, epoch_seed)?;
                 let cam = LiftingCamera::new(s.calib.clone(), a.ida.matrix(), a.bda.matrix())
-                    .map_err(|e| PipelineError::invalid(format!("sample {}: {e}", s.id)))?;
+                    .map_err(|e| {
+                        let frame = self.ds.source().describe_frame(&s.id);
+                        PipelineError::invalid(format!("{frame}: {e}"))
+                    })?;
                 Ok(cam.camera_vector())
             })
             .collect::<Result<Vec<_>>>()?;
@@ -269,13 +272,27 @@ impl BatchLoader for SampleLoader {
             .map(|&i| self.sample(i, epoch_seed))
             .collect::<Result<Vec<_>>>()?;
         let (samples, augs): (Vec<Sample>, Vec<SampleAugmentation>) = items.into_iter().unzip();
-        Ok(Batch::from_samples(
+        Batch::from_samples(
             &samples,
             &augs,
             &self.ds.options().classes,
             &self.model,
             &Device::Cpu,
-        )?)
+        )
+        .map_err(|e| {
+            // The batch names the sample; the dataset knows the files its geometry came from.
+            let msg = e.to_string();
+            match samples
+                .iter()
+                .find(|s| msg.contains(&format!("sample {}:", s.id)))
+            {
+                Some(s) => PipelineError::invalid(format!(
+                    "{}: {msg}",
+                    self.ds.source().describe_frame(&s.id)
+                )),
+                None => e.into(),
+            }
+        })
     }
 }
 
