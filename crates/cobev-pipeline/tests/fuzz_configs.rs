@@ -150,3 +150,155 @@ fn train_config_parser_never_panics() {
     eprintln!("train config: {ok} accepted, {err} rejected");
     assert!(err > 0);
 }
+
+/// Mutations of a binary file: byte flips, truncation, and the safetensors length prefix (the
+/// first 8 bytes, little-endian u64) set to extreme or off-by-some values.
+fn mutate_bytes(seed: &[u8], rng: &mut Rng) -> Vec<u8> {
+    let mut b = seed.to_vec();
+    let header_len = u64::from_le_bytes(seed[..8].try_into().unwrap()) as usize;
+    for _ in 0..1 + rng.below(3) {
+        if b.len() < 9 {
+            break; // truncated below the length prefix: nothing more to mutate
+        }
+        match rng.below(6) {
+            0 => {
+                let n = [
+                    0u64,
+                    1,
+                    7,
+                    u64::MAX,
+                    u64::MAX / 2,
+                    1 << 40,
+                    header_len as u64 + 1,
+                ];
+                let v = n[rng.below(n.len())];
+                b[..8].copy_from_slice(&v.to_le_bytes());
+            }
+            1 => {
+                let k = rng.below(b.len());
+                b.truncate(k.max(1));
+            }
+            2 => {
+                // A number of the JSON header (shapes, offsets) replaced by an extreme one.
+                let end = (8 + header_len).min(b.len());
+                let text = String::from_utf8_lossy(&b[8.min(end)..end]).into_owned();
+                let nums = numbers(&text);
+                if nums.is_empty() {
+                    continue;
+                }
+                let (x, y) = nums[rng.below(nums.len())];
+                let mut t = text.clone();
+                t.replace_range(x..y, NASTY[rng.below(NASTY.len())]);
+                let mut out = b[..8].to_vec();
+                out[..8].copy_from_slice(&(t.len() as u64).to_le_bytes());
+                out.extend_from_slice(t.as_bytes());
+                out.extend_from_slice(&b[end..]);
+                b = out;
+            }
+            _ => {
+                // Flip a byte, mostly inside the header.
+                if b.len() < 2 {
+                    continue;
+                }
+                let span = (8 + header_len).min(b.len());
+                let i = rng.below(span);
+                b[i] ^= 1 << rng.below(8);
+            }
+        }
+    }
+    b
+}
+
+/// Safetensors files (checkpoint weights, bundle weights, camera tables) are read through
+/// `checkpoint::load_tensors`: a corrupt header must be an error naming the file.
+#[test]
+fn safetensors_reader_never_panics() {
+    use candle_core::{Device, Tensor};
+    let dir = tempfile::tempdir().unwrap();
+    let seed_path = dir.path().join("seed.safetensors");
+    let mut t = std::collections::HashMap::new();
+    t.insert(
+        "backbone.conv1.weight".to_string(),
+        Tensor::arange(0f32, 24.0, &Device::Cpu)
+            .unwrap()
+            .reshape((2, 3, 2, 2))
+            .unwrap(),
+    );
+    t.insert(
+        "head.bias".to_string(),
+        Tensor::new(&[1u32, 2, 3], &Device::Cpu).unwrap(),
+    );
+    candle_core::safetensors::save(&t, &seed_path).unwrap();
+    let seed = std::fs::read(&seed_path).unwrap();
+    cobev_pipeline::checkpoint::load_tensors(&seed_path).unwrap();
+    let p = dir.path().join("model.safetensors");
+    let mut rng = Rng(56);
+    let (mut ok, mut err) = (0, 0);
+    for _ in 0..cases() {
+        std::fs::write(&p, mutate_bytes(&seed, &mut rng)).unwrap();
+        match cobev_pipeline::checkpoint::load_tensors(&p) {
+            Ok(_) => ok += 1,
+            Err(e) => {
+                assert!(e.to_string().contains("model.safetensors"), "{e}");
+                err += 1
+            }
+        }
+    }
+    eprintln!("safetensors: {ok} accepted, {err} rejected");
+    assert!(err > 0);
+}
+
+/// A checkpoint's `state.json` (the shipped demo checkpoint's as the seed).
+#[test]
+fn checkpoint_state_parser_never_panics() {
+    let seed = std::fs::read_to_string(repo().join("assets/demo-checkpoint/state.json")).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("ck");
+    std::fs::create_dir_all(&ck).unwrap();
+    std::fs::write(ck.join("model.safetensors"), b"").unwrap();
+    let model = serde_json::from_str::<serde_json::Value>(&seed).unwrap()["model_config"].clone();
+    let mut rng = Rng(78);
+    let (mut ok, mut err) = (0, 0);
+    for _ in 0..cases() {
+        std::fs::write(ck.join("state.json"), mutate(&seed, &mut rng)).unwrap();
+        match cobev_pipeline::checkpoint::read_state(&ck)
+            .and_then(|st| cobev_pipeline::checkpoint::check_config(&ck, &st, &model))
+        {
+            Ok(_) => ok += 1,
+            Err(_) => err += 1,
+        }
+    }
+    eprintln!("checkpoint state: {ok} accepted, {err} rejected");
+    assert!(err > 0);
+}
+
+/// A bundle's `bundle.json` beside a valid `model.json` (the tiny config): parsed, its
+/// `config_hash` checked, never a panic.
+#[test]
+fn bundle_info_parser_never_panics() {
+    use cobev_pipeline::export::{BundleInfo, BUNDLE_FORMAT, BUNDLE_INFO, BUNDLE_MODEL};
+    let cfg = DetectorConfig::from_json_file(repo().join("configs/tiny.json")).unwrap();
+    let info = BundleInfo {
+        format: BUNDLE_FORMAT.into(),
+        dtype: "f32".into(),
+        source_checkpoint: "runs/x/checkpoints/step-00000001".into(),
+        config_hash: cobev_pipeline::checkpoint::fingerprint(&serde_json::to_value(&cfg).unwrap()),
+        folded: Vec::new(),
+        unfolded_batchnorms: vec!["backbone.img_backbone.bn1".into()],
+        camera: None,
+        protocol: "dair-v2x-i".into(),
+    };
+    let seed = serde_json::to_string_pretty(&info).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join(BUNDLE_MODEL), cfg.to_json()).unwrap();
+    let mut rng = Rng(90);
+    let mut err = 0;
+    for _ in 0..cases().min(40) {
+        std::fs::write(dir.path().join(BUNDLE_INFO), mutate(&seed, &mut rng)).unwrap();
+        // No weights file: past bundle.json, loading stops at the weights, as an error.
+        if cobev_pipeline::export::load_bundle(dir.path()).is_err() {
+            err += 1;
+        }
+    }
+    assert!(err > 0);
+}
