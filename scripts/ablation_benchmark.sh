@@ -76,10 +76,10 @@ print("| lifting | supervision | train s | val Car M | het Car M | robustness ta
 print("|---|---|---:|---:|---:|---|")
 for mode in ["hybrid", "depth_only", "height_only"]:
     for sup in ["on", "off"]:
-    d = f"{out}/{mode}-{sup}"
-    if not os.path.exists(f"{d}/done"):
-        continue
-    ap = lambda s: json.load(open(f"{d}/eval-{s}/eval.json"))["headline"]["ap"]["Car"]["moderate"]
-    secs = open(f"{d}/train_seconds").read().strip()
-    print(f"| {mode} | {sup} | {secs} | {ap('val'):.2f} | {ap('heterologous'):.2f} | {d}/perturb.txt |")
+        d = f"{out}/{mode}-{sup}"
+        if not os.path.exists(f"{d}/done"):
+            continue
+        ap = lambda s: json.load(open(f"{d}/eval-{s}/eval.json"))["headline"]["ap"]["Car"]["moderate"]
+        secs = open(f"{d}/train_seconds").read().strip()
+        print(f"| {mode} | {sup} | {secs} | {ap('val'):.2f} | {ap('heterologous'):.2f} | {d}/perturb.txt |")
 PY
