@@ -34,22 +34,7 @@ fn teacher_trains_student_distils_export_has_only_the_student() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path();
     let data = root.join("data");
-    ok(&[
-        "synth",
-        "--out",
-        s(&data),
-        "--lidar",
-        "--intersections",
-        "2",
-        "--frames-per-intersection",
-        "4",
-        "--heterologous-every",
-        "0",
-        "--val-every",
-        "2",
-        "--image-scale",
-        "0.5",
-    ]);
+    synth_small(&data, &["--lidar"]);
     assert!(std::fs::read_dir(data.join("velodyne")).unwrap().count() >= 8);
     let split = data.join("single-infrastructure-split-data.json");
     let spec = |name: &str, points: bool| {

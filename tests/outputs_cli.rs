@@ -22,21 +22,7 @@ fn setup() -> Setup {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().to_path_buf();
     let data = root.join("data");
-    ok(&[
-        "synth",
-        "--out",
-        s(&data),
-        "--intersections",
-        "2",
-        "--frames-per-intersection",
-        "4",
-        "--heterologous-every",
-        "0",
-        "--val-every",
-        "2",
-        "--image-scale",
-        "0.5",
-    ]);
+    synth_small(&data, &[]);
     let split = data.join("single-infrastructure-split-data.json");
     let spec = |split_name: &str| {
         serde_json::json!({"format": "dair", "root": data, "split": split_name,

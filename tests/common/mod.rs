@@ -48,3 +48,23 @@ pub fn s(p: &Path) -> &str {
 pub fn checkpoint(run: &Path, step: u64) -> PathBuf {
     run.join("checkpoints").join(format!("step-{step:08}"))
 }
+
+/// The small synthetic set the CLI tests train on: 2 intersections × 4 frames at half scale,
+/// every second frame in val, no heterologous cameras; `extra` adds flags (`--lidar`).
+pub fn synth_small(data: &Path, extra: &[&str]) {
+    let mut args = vec!["synth", "--out", s(data)];
+    args.extend_from_slice(extra);
+    args.extend_from_slice(&[
+        "--intersections",
+        "2",
+        "--frames-per-intersection",
+        "4",
+        "--heterologous-every",
+        "0",
+        "--val-every",
+        "2",
+        "--image-scale",
+        "0.5",
+    ]);
+    ok(&args);
+}
