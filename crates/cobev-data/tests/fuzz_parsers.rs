@@ -2,19 +2,60 @@
 //! nightly toolchain): arbitrary bytes, and valid seed files mutated byte- and token-wise (bit
 //! flips, insertions, deletions, tokens replaced by extreme numbers, NaN, huge counts). Each
 //! parser must return `Ok` or an `Err` — never panic, abort, hang or allocate what the input
-//! announces. `FUZZ_CASES` (default 300 per target) sets the number of cases; docs/testing.md
-//! records the runs.
+//! announces. `FUZZ_CASES` (default 300 per target) or `FUZZ_SECONDS` sets how long each target
+//! runs (`fuzz_budget.rs`); docs/testing.md records the runs.
 
 use std::path::Path;
 
 use cobev_data::{dair, kitti, pcd, rope3d};
 use proptest::prelude::*;
 
-fn cases() -> u32 {
-    std::env::var("FUZZ_CASES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(300)
+mod fuzz_budget;
+use fuzz_budget::Budget;
+
+/// Runs `test` on values of `strategy` within the target's budget. By case count it is a
+/// proptest run (a panic is shrunk to a minimal input); by time (`FUZZ_SECONDS`) values are
+/// drawn until the deadline, and a panicking input is written to `target/fuzz-crashes/` and
+/// printed before the test fails.
+fn fuzz<S: Strategy>(name: &'static str, strategy: S, test: impl Fn(S::Value))
+where
+    S::Value: Clone + std::fmt::Debug,
+{
+    use proptest::strategy::ValueTree;
+    use proptest::test_runner::{Config, TestRunner};
+    let mut budget = Budget::new(name, 300);
+    if !budget.timed() {
+        let config = Config {
+            cases: budget.cases() as u32,
+            failure_persistence: None,
+            ..Config::default()
+        };
+        TestRunner::new(config)
+            .run(&strategy, |v| {
+                test(v);
+                Ok(())
+            })
+            .unwrap();
+        budget.done = budget.cases();
+    } else {
+        let mut runner = TestRunner::default();
+        while budget.more() {
+            let v = strategy.new_tree(&mut runner).unwrap().current();
+            let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| test(v.clone())));
+            if run.is_err() {
+                let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("fuzz-crashes");
+                std::fs::create_dir_all(&dir).unwrap();
+                let p = dir.join(format!("{name}-{}.txt", budget.done));
+                std::fs::write(&p, format!("{v:?}")).unwrap();
+                panic!(
+                    "fuzz {name}: case {} panicked; input in {}",
+                    budget.done,
+                    p.display()
+                );
+            }
+        }
+    }
+    budget.report("");
 }
 
 const LABELS: &str =
@@ -208,62 +249,84 @@ fn via_file<T>(b: &[u8], name: &str, read: impl Fn(std::path::PathBuf) -> cobev_
     let _ = read(p);
 }
 
-proptest! {
-    #![proptest_config(ProptestConfig { cases: cases(), failure_persistence: None, ..ProptestConfig::default() })]
-
-    #[test]
-    fn kitti_labels_never_panic(b in input(LABELS.as_bytes().to_vec())) {
+#[test]
+fn kitti_labels_never_panic() {
+    fuzz("kitti_labels", input(LABELS.as_bytes().to_vec()), |b| {
         let _ = kitti::parse_labels(&text(&b), Path::new("l.txt"));
-    }
+    });
+}
 
-    #[test]
-    fn kitti_calib_never_panics(b in input(CALIB.as_bytes().to_vec())) {
+#[test]
+fn kitti_calib_never_panics() {
+    fuzz("kitti_calib", input(CALIB.as_bytes().to_vec()), |b| {
         let _ = kitti::parse_calib(&text(&b), Path::new("c.txt"));
-    }
+    });
+}
 
-    #[test]
-    fn rope3d_denorm_and_extrinsics_never_panic(
-        d in input(DENORM.as_bytes().to_vec()),
-        e in input(EXTRINSICS.as_bytes().to_vec()),
-    ) {
+#[test]
+fn rope3d_denorm_and_extrinsics_never_panic() {
+    let inputs = (
+        input(DENORM.as_bytes().to_vec()),
+        input(EXTRINSICS.as_bytes().to_vec()),
+    );
+    fuzz("rope3d_denorm_extrinsics", inputs, |(d, e)| {
         let _ = rope3d::parse_denorm(&text(&d), Path::new("d.txt"));
         let _ = rope3d::parse_extrinsics(&text(&e), Path::new("e.yaml"));
-    }
+    });
+}
 
-    #[test]
-    fn pcd_ascii_never_panics(b in input(pcd_seed("ascii"))) {
+#[test]
+fn pcd_ascii_never_panics() {
+    fuzz("pcd_ascii", input(pcd_seed("ascii")), |b| {
         let _ = pcd::parse_pcd(&b, "a.pcd");
-    }
+    });
+}
 
-    #[test]
-    fn pcd_binary_never_panics(b in input(pcd_seed("binary"))) {
+#[test]
+fn pcd_binary_never_panics() {
+    fuzz("pcd_binary", input(pcd_seed("binary")), |b| {
         let _ = pcd::parse_pcd(&b, "b.pcd");
-    }
+    });
+}
 
-    #[test]
-    fn pcd_binary_compressed_never_panics(b in input(pcd_seed("binary_compressed"))) {
-        let _ = pcd::parse_pcd(&b, "c.pcd");
-    }
+#[test]
+fn pcd_binary_compressed_never_panics() {
+    fuzz(
+        "pcd_binary_compressed",
+        input(pcd_seed("binary_compressed")),
+        |b| {
+            let _ = pcd::parse_pcd(&b, "c.pcd");
+        },
+    );
+}
 
-    #[test]
-    fn dair_json_files_never_panic(
-        k in input(INTRINSIC.as_bytes().to_vec()),
-        x in input(EXTRINSIC.as_bytes().to_vec()),
-        o in input(OBJECTS.as_bytes().to_vec()),
-        i in input(DATA_INFO.as_bytes().to_vec()),
-        s in input(SPLITS.as_bytes().to_vec()),
-    ) {
+#[test]
+fn dair_json_files_never_panic() {
+    let inputs = (
+        input(INTRINSIC.as_bytes().to_vec()),
+        input(EXTRINSIC.as_bytes().to_vec()),
+        input(OBJECTS.as_bytes().to_vec()),
+        input(DATA_INFO.as_bytes().to_vec()),
+        input(SPLITS.as_bytes().to_vec()),
+    );
+    fuzz("dair_json", inputs, |(k, x, o, i, s)| {
         via_file(&k, "k.json", dair::read_intrinsic);
         via_file(&x, "x.json", dair::read_extrinsic);
         via_file(&o, "o.json", dair::read_objects);
         via_file(&i, "data_info.json", dair::read_data_info);
         via_file(&s, "s.json", dair::read_splits);
-    }
+    });
+}
 
-    #[test]
-    fn id_lists_never_panic(b in input(b"000000\n000001\n\n000002\n".to_vec())) {
-        via_file(&b, "val.txt", rope3d::read_tokens);
-    }
+#[test]
+fn id_lists_never_panic() {
+    fuzz(
+        "id_lists",
+        input(b"000000\n000001\n\n000002\n".to_vec()),
+        |b| {
+            via_file(&b, "val.txt", rope3d::read_tokens);
+        },
+    );
 }
 
 /// The seeds themselves are valid (so the mutations start from inputs that parse).

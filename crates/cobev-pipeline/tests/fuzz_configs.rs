@@ -1,20 +1,17 @@
 //! Fuzzing the config parsers (issue 12, part 4): the repository's detector config and training
 //! config with numeric tokens replaced by extreme values, keys dropped and bytes flipped.
 //! `DetectorConfig::from_json` and `TrainConfig::from_json` must return `Ok` or `Err` — never
-//! panic. A seeded generator (no extra dependency); `FUZZ_CASES` (default 400) sets the number
-//! of cases per config.
+//! panic. A seeded generator (no extra dependency); `FUZZ_CASES` (default 400) or `FUZZ_SECONDS`
+//! sets how long each target runs (cobev-data's `fuzz_budget.rs`).
 
 use std::path::{Path, PathBuf};
 
 use cobev_model::config::DetectorConfig;
 use cobev_pipeline::config::TrainConfig;
 
-fn cases() -> u64 {
-    std::env::var("FUZZ_CASES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(400)
-}
+#[path = "../../cobev-data/tests/fuzz_budget.rs"]
+mod fuzz_budget;
+use fuzz_budget::Budget;
 
 /// splitmix64.
 struct Rng(u64);
@@ -123,14 +120,15 @@ fn detector_config_parser_never_panics() {
     DetectorConfig::from_json(&seed, &p).unwrap();
     let mut rng = Rng(12);
     let (mut ok, mut err) = (0, 0);
-    for _ in 0..cases() {
+    let mut budget = Budget::new("detector_config", 400);
+    while budget.more() {
         let text = mutate(&seed, &mut rng);
         match DetectorConfig::from_json(&text, &p) {
             Ok(_) => ok += 1,
             Err(_) => err += 1,
         }
     }
-    eprintln!("detector config: {ok} accepted, {err} rejected");
+    budget.report(&format!(" ({ok} accepted, {err} rejected)"));
     assert!(err > 0);
 }
 
@@ -140,14 +138,15 @@ fn train_config_parser_never_panics() {
     let seed = std::fs::read_to_string(&p).unwrap();
     let mut rng = Rng(34);
     let (mut ok, mut err) = (0, 0);
-    for _ in 0..cases() {
+    let mut budget = Budget::new("train_config", 400);
+    while budget.more() {
         let text = mutate(&seed, &mut rng);
         match TrainConfig::from_json(&text, &p) {
             Ok(_) => ok += 1,
             Err(_) => err += 1,
         }
     }
-    eprintln!("train config: {ok} accepted, {err} rejected");
+    budget.report(&format!(" ({ok} accepted, {err} rejected)"));
     assert!(err > 0);
 }
 
@@ -234,7 +233,8 @@ fn safetensors_reader_never_panics() {
     let p = dir.path().join("model.safetensors");
     let mut rng = Rng(56);
     let (mut ok, mut err) = (0, 0);
-    for _ in 0..cases() {
+    let mut budget = Budget::new("safetensors", 400);
+    while budget.more() {
         std::fs::write(&p, mutate_bytes(&seed, &mut rng)).unwrap();
         match cobev_pipeline::checkpoint::load_tensors(&p) {
             Ok(_) => ok += 1,
@@ -244,7 +244,7 @@ fn safetensors_reader_never_panics() {
             }
         }
     }
-    eprintln!("safetensors: {ok} accepted, {err} rejected");
+    budget.report(&format!(" ({ok} accepted, {err} rejected)"));
     assert!(err > 0);
 }
 
@@ -259,7 +259,8 @@ fn checkpoint_state_parser_never_panics() {
     let model = serde_json::from_str::<serde_json::Value>(&seed).unwrap()["model_config"].clone();
     let mut rng = Rng(78);
     let (mut ok, mut err) = (0, 0);
-    for _ in 0..cases() {
+    let mut budget = Budget::new("checkpoint_state", 400);
+    while budget.more() {
         std::fs::write(ck.join("state.json"), mutate(&seed, &mut rng)).unwrap();
         match cobev_pipeline::checkpoint::read_state(&ck)
             .and_then(|st| cobev_pipeline::checkpoint::check_config(&ck, &st, &model))
@@ -268,7 +269,7 @@ fn checkpoint_state_parser_never_panics() {
             Err(_) => err += 1,
         }
     }
-    eprintln!("checkpoint state: {ok} accepted, {err} rejected");
+    budget.report(&format!(" ({ok} accepted, {err} rejected)"));
     assert!(err > 0);
 }
 
@@ -293,12 +294,15 @@ fn bundle_info_parser_never_panics() {
     std::fs::write(dir.path().join(BUNDLE_MODEL), cfg.to_json()).unwrap();
     let mut rng = Rng(90);
     let mut err = 0;
-    for _ in 0..cases().min(40) {
+    // Each case builds a model: 40 cases unless FUZZ_CASES / FUZZ_SECONDS ask for more.
+    let mut budget = Budget::new("bundle_info", 40);
+    while budget.more() {
         std::fs::write(dir.path().join(BUNDLE_INFO), mutate(&seed, &mut rng)).unwrap();
         // No weights file: past bundle.json, loading stops at the weights, as an error.
         if cobev_pipeline::export::load_bundle(dir.path()).is_err() {
             err += 1;
         }
     }
+    budget.report(&format!(" ({err} rejected)"));
     assert!(err > 0);
 }
