@@ -46,9 +46,26 @@ pub struct Args {
     /// voxel pooling). Forward in eval mode, and forward + backward in train mode (no warm-up
     /// round: the passes take seconds to minutes); or `detector`, the whole DAIR-V2X-I R50
     /// detector (configs/dair_r50_128x128.json: image branch, voxel pooling, CFS, BEV encoder,
-    /// head), forward in eval mode only.
-    #[arg(long, value_parser = ["r50", "image", "detector"])]
+    /// head), forward in eval mode only; or `train-step`, the training step of `--config` (a
+    /// training config): forward with the losses, backward and AdamW on one batch of its
+    /// training split, `--warmup` + `--steps` times.
+    #[arg(long, value_parser = ["r50", "image", "detector", "train-step"])]
     model: Option<String>,
+    /// The training config of `--model train-step` (e.g. configs/train/cpu_r18_synth.json).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Batch size of `--model train-step` (default: the config's).
+    #[arg(long)]
+    batch: Option<usize>,
+    /// Timed steps of `--model train-step` (after the warm-up).
+    #[arg(long, default_value_t = 5)]
+    steps: usize,
+    /// Untimed warm-up steps of `--model train-step`.
+    #[arg(long, default_value_t = 2)]
+    warmup: usize,
+    /// Write the `--model train-step` timings (every step, medians, peak RSS) to this JSON file.
+    #[arg(long)]
+    json: Option<PathBuf>,
     /// Also write the markdown table to this file.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -64,6 +81,13 @@ fn load_average() -> String {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     anyhow::ensure!(a.reps > 0, "--reps must be at least 1");
+    if a.model.as_deref() == Some("train-step") {
+        return run_train_step(&a);
+    }
+    anyhow::ensure!(
+        a.config.is_none(),
+        "--config is for --model train-step (the other benchmarks build fixed networks)"
+    );
     if let Some(m) = &a.model {
         return run_model(m, &a);
     }
@@ -292,6 +316,40 @@ fn run_model(which: &str, a: &Args) -> anyhow::Result<()> {
     if let Some(path) = &a.out {
         cobev_data::error::write_atomic(path, report.as_bytes())
             .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// `--model train-step`: the project's training step (`cobev_pipeline::step_bench`).
+fn run_train_step(a: &Args) -> anyhow::Result<()> {
+    let path = a
+        .config
+        .as_ref()
+        .context("--model train-step needs --config (a training config)")?;
+    let cfg = cobev_pipeline::config::TrainConfig::from_file(path)?;
+    let load_before = load_average();
+    let r = cobev_pipeline::step_bench::bench_train_step(&cfg, a.batch, a.steps, a.warmup)?;
+    let m = &r.median;
+    println!(
+        "{}: {} parameters, batch {}, {} rayon threads; load average {load_before} before, {} after\n\
+         median of {} steps: step {:.3} s (forward {:.3}, backward {:.3}, optimizer {:.3}), \
+         {:.0} minor faults per step, peak RSS {:.0} MiB",
+        path.display(),
+        r.parameters,
+        r.batch,
+        r.threads,
+        load_average(),
+        a.steps,
+        m.step_s,
+        m.forward_s,
+        m.backward_s,
+        m.optimizer_s,
+        m.minor_faults,
+        r.peak_rss_bytes as f64 / (1u64 << 20) as f64
+    );
+    if let Some(p) = &a.json {
+        cobev_data::error::write_atomic(p, serde_json::to_string_pretty(&r)?.as_bytes())
+            .with_context(|| format!("writing {}", p.display()))?;
     }
     Ok(())
 }

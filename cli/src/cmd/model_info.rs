@@ -3,6 +3,8 @@
 
 use std::path::PathBuf;
 
+use anyhow::Context;
+
 use cobev_model::config::DetectorConfig;
 use cobev_model::detector::module_report;
 use cobev_model::memory::gib;
@@ -15,6 +17,11 @@ pub struct Args {
     /// Also list each module's direct sub-modules.
     #[arg(long)]
     detail: bool,
+    /// Also write every tensor's name and shape (parameters and BatchNorm buffers) to this JSON
+    /// file: `{"name": [dims…], …}`, the names a PyTorch `state_dict` of the same network has
+    /// (scripts/bench/torch_train_step.py checks its peer against it).
+    #[arg(long)]
+    shapes: Option<PathBuf>,
 }
 
 fn millions(n: usize) -> String {
@@ -24,6 +31,14 @@ fn millions(n: usize) -> String {
 pub fn run(a: Args) -> anyhow::Result<()> {
     let cfg = DetectorConfig::from_json_file(&a.config)?;
     let (rows, total) = module_report(&cfg)?;
+    if let Some(path) = &a.shapes {
+        let (_, shapes) = cobev_model::param_count::shape_only(|vb| {
+            cobev_model::detector::Detector::new(cfg.clone(), vb)
+        })?;
+        let text = serde_json::to_string_pretty(&shapes)?;
+        cobev_data::error::write_atomic(path, text.as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
     println!("{} ({})", a.config.display(), cfg.name);
     println!("{:<46} {:>12} {:>11}  what", "module", "parameters", "");
     for r in &rows {

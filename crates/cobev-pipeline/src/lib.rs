@@ -47,6 +47,7 @@ pub mod outdir;
 pub mod robustness;
 pub mod run;
 pub mod schedule;
+pub mod step_bench;
 pub mod train;
 
 #[cfg(test)]
