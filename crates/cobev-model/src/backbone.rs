@@ -18,6 +18,7 @@ use crate::nn::{BatchNorm, BatchNormConfig, Conv2d, Conv2dConfig, ConvInit, Coun
 use candle_core::{bail, Device, Module, ModuleT, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use cobev_ops::maxpool::{max_pool2d, MaxPool2dConfig};
+use cobev_ops::relu::relu;
 use std::path::Path;
 
 /// Residual block type.
@@ -286,13 +287,13 @@ impl BasicBlock {
 
 impl ModuleT for BasicBlock {
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = self.bn1.forward_t(&self.conv1.forward(x)?, train)?.relu()?;
+        let y = self.bn1.forward_relu_t(&self.conv1.forward(x)?, train)?;
         let y = self.bn2.forward_t(&self.conv2.forward(&y)?, train)?;
         let identity = match &self.downsample {
             Some(d) => d.forward_t(x, train)?,
             None => x.clone(),
         };
-        (y + identity)?.relu()
+        relu(&(y + identity)?)
     }
 }
 
@@ -379,17 +380,14 @@ impl Bottleneck {
 
 impl ModuleT for Bottleneck {
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = self.bn1.forward_t(&self.conv1.forward(x)?, train)?.relu()?;
-        let y = self
-            .bn2
-            .forward_t(&self.conv2.forward(&y)?, train)?
-            .relu()?;
+        let y = self.bn1.forward_relu_t(&self.conv1.forward(x)?, train)?;
+        let y = self.bn2.forward_relu_t(&self.conv2.forward(&y)?, train)?;
         let y = self.bn3.forward_t(&self.conv3.forward(&y)?, train)?;
         let identity = match &self.downsample {
             Some(d) => d.forward_t(x, train)?,
             None => x.clone(),
         };
-        (y + identity)?.relu()
+        relu(&(y + identity)?)
     }
 }
 
@@ -548,10 +546,7 @@ impl ResNet {
     pub fn forward_features(&self, x: &Tensor, train: bool) -> Result<ResNetFeatures> {
         // norm_eval keeps every BN in eval mode; frozen ones are eval anyway.
         let bn_train = train && !self.cfg.norm_eval;
-        let stem = self
-            .bn1
-            .forward_t(&self.conv1.forward(x)?, bn_train)?
-            .relu()?;
+        let stem = self.bn1.forward_relu_t(&self.conv1.forward(x)?, bn_train)?;
         let pooled = if self.cfg.with_maxpool {
             max_pool2d(&stem, &MaxPool2dConfig::RESNET_STEM)?
         } else {

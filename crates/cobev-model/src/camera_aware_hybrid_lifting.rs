@@ -26,6 +26,7 @@ use crate::nn::{
 };
 use candle_core::{bail, DType, Device, Module, ModuleT, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
+use cobev_ops::relu::relu;
 
 /// Length of the camera vector (geometry.md §8).
 pub const CAMERA_VECTOR_LEN: usize = 27;
@@ -129,7 +130,7 @@ fn torch_linear(in_f: usize, out_f: usize, vb: VarBuilder) -> Result<Linear> {
 
 impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(x)?.relu()?)
+        self.fc2.forward(&relu(&self.fc1.forward(x)?)?)
     }
 }
 
@@ -160,7 +161,7 @@ impl SeLayer {
     pub fn forward(&self, x: &Tensor, x_se: &Tensor) -> Result<Tensor> {
         let g = self
             .conv_expand
-            .forward(&self.conv_reduce.forward(x_se)?.relu()?)?;
+            .forward(&relu(&self.conv_reduce.forward(x_se)?)?)?;
         x.broadcast_mul(&candle_nn::ops::sigmoid(&g)?)
     }
 }
@@ -206,9 +207,7 @@ impl AsppModule {
 
 impl ModuleT for AsppModule {
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.bn
-            .forward_t(&self.atrous_conv.forward(x)?, train)?
-            .relu()
+        self.bn.forward_relu_t(&self.atrous_conv.forward(x)?, train)
     }
 }
 
@@ -277,14 +276,11 @@ impl Aspp {
         let pooled = x.mean_keepdim(3)?.mean_keepdim(2)?;
         let g = self
             .gap_bn
-            .forward_t(&self.gap_conv.forward(&pooled)?, train)?
-            .relu()?;
+            .forward_relu_t(&self.gap_conv.forward(&pooled)?, train)?;
         let c = g.dim(1)?;
         outs.push(g.broadcast_as((b, c, h, w))?.contiguous()?);
         let cat = Tensor::cat(&outs, 1)?;
-        self.bn1
-            .forward_t(&self.conv1.forward(&cat)?, train)?
-            .relu()
+        self.bn1.forward_relu_t(&self.conv1.forward(&cat)?, train)
     }
 }
 
@@ -558,8 +554,7 @@ impl DepthHeightNet {
         let cam = self.bn.forward_t(camera, train)?;
         let xr = self
             .reduce_bn
-            .forward_t(&self.reduce_conv.forward(x)?, train)?
-            .relu()?;
+            .forward_relu_t(&self.reduce_conv.forward(x)?, train)?;
         let context_mlp = self.context_mlp.forward(&cam)?;
         let mid = context_mlp.dim(1)?;
         let context_se = self

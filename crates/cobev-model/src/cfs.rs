@@ -25,6 +25,7 @@
 
 use candle_core::{Module, ModuleT, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
+use cobev_ops::relu::relu;
 
 use crate::config::CfsVariant;
 use crate::fusion::{blend, Encoder3d};
@@ -60,7 +61,7 @@ impl ChannelGate3d {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (b, _, _, _, _) = x.dims5()?;
         let flat = x.flatten_from(2)?;
-        let mlp = |v: &Tensor| self.fc2.forward(&self.fc1.forward(v)?.relu()?);
+        let mlp = |v: &Tensor| self.fc2.forward(&relu(&self.fc1.forward(v)?)?);
         let g = (mlp(&flat.mean(2)?)? + mlp(&flat.max(2)?)?)?;
         let c = g.dim(1)?;
         candle_nn::ops::sigmoid(&g)?.reshape((b, c, 1, 1, 1))

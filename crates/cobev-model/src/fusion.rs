@@ -21,6 +21,7 @@
 
 use candle_core::{Module, ModuleT, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
+use cobev_ops::relu::relu;
 
 use crate::cfs::{CfsFusion, SpatialGate3d};
 use crate::config::{FusionConfig, FusionMethod};
@@ -52,7 +53,7 @@ impl Encoder3d {
 
 impl ModuleT for Encoder3d {
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        x.apply(&self.conv)?.apply_t(&self.bn, train)?.relu()
+        self.bn.forward_relu_t(&x.apply(&self.conv)?, train)
     }
 }
 
@@ -124,7 +125,7 @@ impl ChannelFusion {
         let h = self.pts_enc.forward_t(h, train)?;
         let (b, c, _, _, _) = d.dims5()?;
         let pooled = Tensor::cat(&[&d, &h], 1)?.flatten_from(2)?.mean(2)?;
-        let w = self.fc2.forward(&self.fc0.forward(&pooled)?.relu()?)?;
+        let w = self.fc2.forward(&relu(&self.fc0.forward(&pooled)?)?)?;
         let w = candle_nn::ops::sigmoid(&w)?.reshape((b, c, 1, 1, 1))?;
         self.volume_pp.forward_t(&blend(&w, &d, &h)?, train)
     }
@@ -195,10 +196,9 @@ impl VisFuser {
     pub fn parts(&self, d: &Tensor, h: &Tensor, train: bool) -> Result<VisFuserParts> {
         let d = self.img_enc.forward_t(d, train)?;
         let h = self.pts_enc.forward_t(h, train)?;
-        let w = Tensor::cat(&[&d, &h], 1)?
-            .apply(&self.vis_conv)?
-            .apply_t(&self.vis_bn, train)?
-            .relu()?
+        let w = self
+            .vis_bn
+            .forward_relu_t(&Tensor::cat(&[&d, &h], 1)?.apply(&self.vis_conv)?, train)?
             .apply(&self.vis_out)?;
         let w = candle_nn::ops::sigmoid(&w)?;
         let bev = self.volume_pp.forward_t(&blend(&w, &d, &h)?, train)?;

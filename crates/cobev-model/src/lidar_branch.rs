@@ -218,7 +218,7 @@ impl Conv3dBnRelu {
 
 impl ModuleT for Conv3dBnRelu {
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        x.apply(&self.conv)?.apply_t(&self.bn, train)?.relu()
+        self.bn.forward_relu_t(&x.apply(&self.conv)?, train)
     }
 }
 

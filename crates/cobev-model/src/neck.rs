@@ -115,7 +115,7 @@ pub struct Deblock {
 
 impl ModuleT for Deblock {
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.bn.forward_t(&self.resample.forward(x)?, train)?.relu()
+        self.bn.forward_relu_t(&self.resample.forward(x)?, train)
     }
 }
 

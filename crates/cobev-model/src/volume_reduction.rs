@@ -13,6 +13,7 @@
 use candle_core::{bail, ModuleT, Result, Tensor};
 use candle_nn::VarBuilder;
 use cobev_ops::conv3d::Conv3dConfig;
+use cobev_ops::relu::relu;
 
 use crate::nn::conv3d::Conv3d;
 use crate::nn::{BatchNorm, BatchNormConfig, CountParams};
@@ -42,13 +43,13 @@ impl BasicBlock3d {
 
 impl ModuleT for BasicBlock3d {
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = x
-            .apply(&self.conv1)?
-            .apply_t(&self.bn1, train)?
-            .relu()?
+        let y = x.apply(&self.conv1)?;
+        let y = self
+            .bn1
+            .forward_relu_t(&y, train)?
             .apply(&self.conv2)?
             .apply_t(&self.bn2, train)?;
-        (y + x)?.relu()
+        relu(&(y + x)?)
     }
 }
 
@@ -84,7 +85,7 @@ impl HeightStridedConv3d {
 
 impl ModuleT for HeightStridedConv3d {
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        x.apply(&self.conv)?.apply_t(&self.bn, train)?.relu()
+        self.bn.forward_relu_t(&x.apply(&self.conv)?, train)
     }
 }
 

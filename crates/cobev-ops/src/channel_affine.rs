@@ -20,7 +20,7 @@ fn plane_dims(shape: &Shape) -> Result<(usize, usize, usize)> {
     Ok((d[0], d[1], plane))
 }
 
-fn affine_kernel<T: Real>(x: &[T], s: &[T], t: &[T], c: usize, plane: usize) -> Vec<T> {
+fn affine_kernel<T: Real>(x: &[T], s: &[T], t: &[T], c: usize, plane: usize, relu: bool) -> Vec<T> {
     let mut out = vec![T::ZERO; x.len()];
     if plane == 0 {
         return out;
@@ -30,8 +30,15 @@ fn affine_kernel<T: Real>(x: &[T], s: &[T], t: &[T], c: usize, plane: usize) -> 
         .enumerate()
         .for_each(|(i, (o, xi))| {
             let (sc, sh) = (s[i % c], t[i % c]);
-            for (o, &v) in o.iter_mut().zip(xi) {
-                *o = v * sc + sh;
+            if relu {
+                for (o, &v) in o.iter_mut().zip(xi) {
+                    let y = v * sc + sh;
+                    *o = if y > T::ZERO { y } else { T::ZERO };
+                }
+            } else {
+                for (o, &v) in o.iter_mut().zip(xi) {
+                    *o = v * sc + sh;
+                }
             }
         });
     out
@@ -62,7 +69,10 @@ fn sums_kernel<T: Real>(dy: &[T], x: &[T], c: usize, plane: usize) -> Vec<T> {
     out
 }
 
-struct ChannelAffine;
+/// `x · s + t`, followed by a ReLU when `relu` (BatchNorm + ReLU in one pass each way).
+struct ChannelAffine {
+    relu: bool,
+}
 
 impl CustomOp3 for ChannelAffine {
     fn name(&self) -> &'static str {
@@ -94,6 +104,7 @@ impl CustomOp3 for ChannelAffine {
                     contiguous_slice(t, l3, "shift")?,
                     c,
                     plane,
+                    self.relu,
                 ))
             }
             (CpuStorage::F64(x), CpuStorage::F64(s), CpuStorage::F64(t)) => {
@@ -103,6 +114,7 @@ impl CustomOp3 for ChannelAffine {
                     contiguous_slice(t, l3, "shift")?,
                     c,
                     plane,
+                    self.relu,
                 ))
             }
             _ => bail!("channel_affine: x, scale and shift must all be f32 or all f64"),
@@ -115,12 +127,16 @@ impl CustomOp3 for ChannelAffine {
         x: &Tensor,
         s: &Tensor,
         _t: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let grad = grad.contiguous()?;
+        let grad = if self.relu {
+            crate::relu::relu_mask(grad, res)?
+        } else {
+            grad.contiguous()?
+        };
         let zeros = s.zeros_like()?;
-        let dx = grad.apply_op3_no_bwd(s, &zeros, &ChannelAffine)?;
+        let dx = grad.apply_op3_no_bwd(s, &zeros, &ChannelAffine { relu: false })?;
         let sums = grad.apply_op2_no_bwd(x, &ChannelSums)?;
         let ds = sums.get(0)?;
         let dt = sums.get(1)?;
@@ -173,6 +189,16 @@ impl CustomOp2 for ChannelSums {
 /// `shift` are `[C]`. Gradients flow to all three. CPU f32/f64 only; other devices and dtypes
 /// use candle's broadcast ops (same values, slower backward).
 pub fn channel_affine(x: &Tensor, scale: &Tensor, shift: &Tensor) -> Result<Tensor> {
+    affine(x, scale, shift, false)
+}
+
+/// `max(x · scale[c] + shift[c], 0)`: [`channel_affine`] and a ReLU in one op (BatchNorm +
+/// ReLU), with the one-pass ReLU backward of [`crate::relu`].
+pub fn channel_affine_relu(x: &Tensor, scale: &Tensor, shift: &Tensor) -> Result<Tensor> {
+    affine(x, scale, shift, true)
+}
+
+fn affine(x: &Tensor, scale: &Tensor, shift: &Tensor, relu: bool) -> Result<Tensor> {
     let (_, c, _) = plane_dims(x.shape())?;
     if scale.dims() != [c] || shift.dims() != [c] {
         bail!(
@@ -186,14 +212,15 @@ pub fn channel_affine(x: &Tensor, scale: &Tensor, shift: &Tensor) -> Result<Tens
     if !fast {
         let mut shape = vec![1usize; x.rank()];
         shape[1] = c;
-        return x
+        let y = x
             .broadcast_mul(&scale.reshape(shape.as_slice())?)?
-            .broadcast_add(&shift.reshape(shape.as_slice())?);
+            .broadcast_add(&shift.reshape(shape.as_slice())?)?;
+        return if relu { y.relu() } else { Ok(y) };
     }
     x.contiguous()?.apply_op3(
         &scale.to_dtype(x.dtype())?.contiguous()?,
         &shift.to_dtype(x.dtype())?.contiguous()?,
-        ChannelAffine,
+        ChannelAffine { relu },
     )
 }
 
@@ -233,6 +260,32 @@ mod tests {
             )
             .unwrap();
         }
+    }
+
+    #[test]
+    fn fused_relu_matches_affine_then_relu() {
+        let dev = Device::Cpu;
+        let x = seeded_randn(&[2, 3, 4, 5], 7, &dev).unwrap();
+        let s = seeded_randn(&[3], 8, &dev).unwrap();
+        let t = seeded_randn(&[3], 9, &dev).unwrap();
+        let y = channel_affine_relu(&x, &s, &t).unwrap();
+        let want = reference(&x, &s, &t).relu().unwrap();
+        assert!(max_abs_diff(&y, &want).unwrap() < 1e-14);
+        // Away from the kink (|x·s + t| ≥ 0.05 everywhere), finite differences are defined.
+        let pre = reference(&x, &s, &t);
+        let x = (pre.sign().unwrap() * 0.05 + &pre).unwrap();
+        let one = Tensor::ones(3, DType::F64, &dev).unwrap();
+        let zero = Tensor::zeros(3, DType::F64, &dev).unwrap();
+        let cfg = GradCheckConfig {
+            eps: 1e-4,
+            ..GradCheckConfig::default()
+        };
+        check_gradients(
+            |v| channel_affine_relu(&v[0], &v[1], &v[2]),
+            &[x, one, zero],
+            &cfg,
+        )
+        .unwrap();
     }
 
     #[test]

@@ -5,9 +5,11 @@
 
 pub mod alloc;
 pub mod channel_affine;
+pub mod channel_moments;
 pub mod conv2d;
 pub mod conv3d;
 pub mod dcn;
 pub mod gradcheck;
 pub mod maxpool;
+pub mod relu;
 pub mod voxel_pooling;

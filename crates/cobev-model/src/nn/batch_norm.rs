@@ -145,11 +145,20 @@ impl BatchNorm {
 
     /// `x·scale + shift` with `scale`, `shift` of shape [C] broadcast along dim 1 (one pass
     /// forward and backward: `cobev_ops::channel_affine`).
-    fn apply(x: &Tensor, scale: &Tensor, shift: &Tensor) -> Result<Tensor> {
-        cobev_ops::channel_affine::channel_affine(x, scale, shift)
+    fn apply(x: &Tensor, scale: &Tensor, shift: &Tensor, relu: bool) -> Result<Tensor> {
+        if relu {
+            cobev_ops::channel_affine::channel_affine_relu(x, scale, shift)
+        } else {
+            cobev_ops::channel_affine::channel_affine(x, scale, shift)
+        }
     }
 
-    fn forward_impl(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    /// `relu(bn(x))` in one op each way (the Conv–BN–ReLU of every ResNet stage and head).
+    pub fn forward_relu_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.forward_impl(x, train, true)
+    }
+
+    fn forward_impl(&self, x: &Tensor, train: bool, relu: bool) -> Result<Tensor> {
         if x.rank() < 2 || x.dim(1)? != self.num_features {
             bail!(
                 "BatchNorm: input {:?} must be [N, {}, ...]",
@@ -168,11 +177,9 @@ impl BatchNorm {
                     x.dims()
                 );
             }
-            // Reductions over the last dim are the fast ones in candle: [C, M] channel-major.
-            let xt = x.transpose(0, 1)?.reshape((c, m))?;
-            let mean = xt.mean_keepdim(1)?;
-            let var = xt.broadcast_sub(&mean)?.sqr()?.mean_keepdim(1)?;
-            let (mean, var) = (mean.flatten_all()?, var.flatten_all()?);
+            // One op for both statistics, with a one-pass backward (cobev_ops::channel_moments).
+            let mv = cobev_ops::channel_moments::channel_moments(x)?;
+            let (mean, var) = (mv.get(0)?, mv.get(1)?);
             let mo = MOMENTUM_OVERRIDE
                 .with(|m| m.get())
                 .unwrap_or(self.cfg.momentum);
@@ -199,7 +206,7 @@ impl BatchNorm {
             Some(b) => (b.to_dtype(dtype)? - (&mean * &scale)?)?,
             None => (&mean * &scale)?.neg()?,
         };
-        Self::apply(x, &scale, &shift)
+        Self::apply(x, &scale, &shift, relu)
     }
 }
 
@@ -224,7 +231,7 @@ pub fn with_momentum<R>(momentum: f64, f: impl FnOnce() -> R) -> R {
 
 impl ModuleT for BatchNorm {
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.forward_impl(x, train)
+        self.forward_impl(x, train, false)
     }
 }
 
