@@ -163,8 +163,14 @@ impl SeparateHead {
         let mut rot = None;
         let mut vel = None;
         let mut heatmap = None;
-        for b in &self.branches {
-            let y = Some(b.forward_t(x, train)?);
+        // The branches' hidden convs read the same input: one stacked conv for all of them.
+        let hidden: Vec<&Conv2d> = self.branches.iter().map(|b| &b.hidden.conv).collect();
+        let hidden = crate::nn::conv2d::forward_stacked(&hidden, x)?;
+        for (b, h) in self.branches.iter().zip(hidden) {
+            let y = Some(
+                b.out
+                    .forward(&b.hidden.bn.forward_relu_t(&h.contiguous()?, train)?)?,
+            );
             match b.name {
                 "reg" => reg = y,
                 "height" => height = y,

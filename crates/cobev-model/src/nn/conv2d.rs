@@ -261,6 +261,55 @@ impl Module for Conv2d {
     }
 }
 
+/// Several convs of the same input and the same geometry (stride, padding, dilation,
+/// groups = 1, input channels), run as one conv with their weights stacked along the output
+/// channels: one im2col of `x` and one wider GEMM instead of one of each per conv (the
+/// CenterPoint head's branches). Returns each conv's output (narrowed views of the stacked
+/// one); the gradients reach every conv's own weight and bias through the concatenation.
+pub fn forward_stacked(convs: &[&Conv2d], x: &Tensor) -> Result<Vec<Tensor>> {
+    let Some(first) = convs.first() else {
+        return Ok(Vec::new());
+    };
+    let c = first.cfg;
+    let same = |k: &Conv2d| {
+        (
+            k.cfg.stride,
+            k.cfg.padding,
+            k.cfg.dilation,
+            k.cfg.groups,
+            k.cfg.bias,
+        ) == (c.stride, c.padding, c.dilation, c.groups, c.bias)
+            && k.weight.dims()[1..] == first.weight.dims()[1..]
+    };
+    if c.groups != 1 || !convs.iter().all(|k| same(k)) {
+        return convs.iter().map(|k| k.forward(x)).collect();
+    }
+    let w: Vec<Tensor> = convs.iter().map(|k| k.param(&k.weight)).collect();
+    let b: Option<Vec<Tensor>> = convs
+        .iter()
+        .map(|k| k.bias.as_ref().map(|b| k.param(b)))
+        .collect();
+    let bias = b.map(|b| Tensor::cat(&b, 0)).transpose()?;
+    let y = conv2d(
+        x,
+        &Tensor::cat(&w, 0)?,
+        bias.as_ref(),
+        c.stride,
+        c.padding,
+        c.dilation,
+        1,
+    )?;
+    let mut at = 0;
+    convs
+        .iter()
+        .map(|k| {
+            let n = k.out_channels();
+            at += n;
+            y.narrow(1, at - n, n)
+        })
+        .collect()
+}
+
 impl CountParams for Conv2d {
     fn num_params(&self) -> usize {
         self.weight.elem_count() + self.bias.as_ref().map_or(0, |b| b.elem_count())
@@ -385,5 +434,71 @@ impl Module for ConvTranspose2d {
 impl CountParams for ConvTranspose2d {
     fn num_params(&self) -> usize {
         self.weight.elem_count() + self.bias.as_ref().map_or(0, |b| b.elem_count())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device, Var};
+    use candle_nn::VarMap;
+
+    /// Stacked convs give each conv's own output and the same gradients as running them apart.
+    #[test]
+    fn stacked_convs_equal_separate_ones_in_value_and_gradient() {
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu);
+        let cfg = Conv2dConfig::default().padding(1);
+        let convs: Vec<Conv2d> = [3, 1, 2]
+            .iter()
+            .enumerate()
+            .map(|(i, &o)| Conv2d::new(4, o, 3, cfg, vb.pp(i)).unwrap())
+            .collect();
+        let refs: Vec<&Conv2d> = convs.iter().collect();
+        let x = Var::from_tensor(&Tensor::randn(0f64, 1.0, (2, 4, 5, 6), &Device::Cpu).unwrap())
+            .unwrap();
+        let stacked = forward_stacked(&refs, x.as_tensor()).unwrap();
+        let apart: Vec<Tensor> = convs
+            .iter()
+            .map(|c| c.forward(x.as_tensor()).unwrap())
+            .collect();
+        let loss = |ys: &[Tensor]| -> Tensor {
+            let mut l = Tensor::zeros((), DType::F64, &Device::Cpu).unwrap();
+            for (i, y) in ys.iter().enumerate() {
+                l = (l + (y.sqr().unwrap().sum_all().unwrap() * (i + 1) as f64).unwrap()).unwrap();
+            }
+            l
+        };
+        let (gs, ga) = (
+            loss(&stacked).backward().unwrap(),
+            loss(&apart).backward().unwrap(),
+        );
+        for (s, a) in stacked.iter().zip(&apart) {
+            assert_eq!(s.dims(), a.dims());
+            let d = (s - a)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap();
+            assert!(d < 1e-12, "{d}");
+        }
+        let mut vars: Vec<Tensor> = convs.iter().map(|c| c.weight.clone()).collect();
+        vars.extend(convs.iter().map(|c| c.bias.clone().unwrap()));
+        vars.push(x.as_tensor().clone());
+        for v in &vars {
+            let (s, a) = (gs.get(v).unwrap(), ga.get(v).unwrap());
+            let d = (s - a)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap();
+            assert!(d < 1e-10, "{d}");
+        }
     }
 }
