@@ -448,7 +448,8 @@ pub fn load_bundle(dir: &Path) -> Result<Bundle> {
         let tp = dir.join(BUNDLE_TABLES);
         let t = load_tensors(&tp)?;
         let calib = cam.calib();
-        let (d, h) = camera_tables(&det, &calib)?;
+        let (d, h) = camera_tables(&det, &calib)
+            .map_err(|e| PipelineError::checkpoint(&info_path, e.to_string()))?;
         for (name, want) in [("depth_index", &d), ("height_index", &h)] {
             let got: Vec<u32> = t
                 .get(name)
@@ -467,7 +468,7 @@ pub fn load_bundle(dir: &Path) -> Result<Bundle> {
         // Cache the camera's plan once: frames of the fixed camera then skip the geometry.
         let aug = SampleAugmentation::test_time(calib.image_size, &model);
         let lc = LiftingCamera::new(calib, aug.ida.matrix(), BdaParams::IDENTITY.matrix())
-            .map_err(|e| PipelineError::invalid(format!("bundle camera: {e}")))?;
+            .map_err(|e| PipelineError::checkpoint(&info_path, format!("camera: {e}")))?;
         det.planner.plans(std::slice::from_ref(&lc))?;
     }
     Ok(Bundle {
