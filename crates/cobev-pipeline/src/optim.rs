@@ -182,13 +182,17 @@ impl AdamW {
         self.params.iter().map(|p| (p.name.as_str(), &p.var))
     }
 
-    /// One update of every parameter that has a gradient in `grads`.
+    /// One update of every parameter that has a gradient in `grads`. Parameters are updated
+    /// in parallel (they are independent); on the CPU in f32 in place ([`fused_update`]), with
+    /// exactly the arithmetic of the tensor-op version, which every other device and dtype
+    /// uses.
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
-        let (b1, b2, eps) = (self.config.beta1, self.config.beta2, self.config.eps);
+        use rayon::prelude::*;
+        let config = self.config;
         let lr = self.lr;
-        for p in &mut self.params {
+        self.params.par_iter_mut().try_for_each(|p| -> Result<()> {
             let Some(g) = grads.get(p.var.as_tensor()) else {
-                continue;
+                return Ok(());
             };
             let g = g.detach();
             let st = match p.state.take() {
@@ -200,29 +204,26 @@ impl AdamW {
                 },
             };
             let step = st.step + 1;
-            let theta = p.var.as_tensor().detach();
-            let theta = if p.decay && self.config.weight_decay != 0.0 {
-                theta.affine(1.0 - lr * self.config.weight_decay, 0.0)?
+            let k = Coefficients::new(&config, lr, step, p.decay);
+            let (exp_avg, exp_avg_sq) = if fused_update(&p.var, &g, &st, &k)? {
+                (st.exp_avg, st.exp_avg_sq)
             } else {
-                theta
+                let (theta, m, v) = tensor_update(&p.var, &g, &st, &k)?;
+                p.var.set(&theta)?;
+                (m, v)
             };
-            let exp_avg = (st.exp_avg.affine(b1, 0.0)? + g.affine(1.0 - b1, 0.0)?)?;
-            let exp_avg_sq = (st.exp_avg_sq.affine(b2, 0.0)? + g.sqr()?.affine(1.0 - b2, 0.0)?)?;
-            let bc1 = 1.0 - b1.powi(step as i32);
-            let bc2_sqrt = (1.0 - b2.powi(step as i32)).sqrt();
-            let denom = exp_avg_sq.sqrt()?.affine(1.0 / bc2_sqrt, eps)?;
-            let update = exp_avg.div(&denom)?.affine(lr / bc1, 0.0)?;
-            p.var.set(&(theta - update)?)?;
             p.state = Some(Moments {
                 step,
                 exp_avg,
                 exp_avg_sq,
             });
-        }
-        Ok(())
+            Ok(())
+        })
     }
 
-    /// The moments as named tensors: `<param>.exp_avg` and `<param>.exp_avg_sq`.
+    /// The moments as named tensors: `<param>.exp_avg` and `<param>.exp_avg_sq`. They share
+    /// storage with the live moments, which the next [`AdamW::step`] updates in place: write
+    /// them out (or copy them) before stepping again.
     pub fn state_tensors(&self) -> HashMap<String, Tensor> {
         let mut out = HashMap::new();
         for p in &self.params {
@@ -286,7 +287,14 @@ impl AdamW {
                         ));
                         None
                     }
-                    Some(t) => Some(t.clone()),
+                    // Owned copies: the optimizer updates its moments in place.
+                    Some(t) => match t.copy() {
+                        Ok(c) => Some(c),
+                        Err(e) => {
+                            problems.push(format!("`{key}`: {e}"));
+                            None
+                        }
+                    },
                 }
             };
             if let (Some(m), Some(v)) = (get(EXP_AVG), get(EXP_AVG_SQ)) {
@@ -339,6 +347,187 @@ impl AdamW {
         self.lr = state.lr;
         Ok(())
     }
+}
+
+/// The scalars of one AdamW update, as the tensor ops take them.
+struct Coefficients {
+    /// 1 − lr·wd (1 when the parameter is not decayed).
+    decay: f64,
+    b1: f64,
+    b2: f64,
+    /// 1 / sqrt(1 − β₂^t).
+    inv_bc2_sqrt: f64,
+    eps: f64,
+    /// lr / (1 − β₁^t).
+    step_size: f64,
+}
+
+impl Coefficients {
+    fn new(c: &AdamWConfig, lr: f64, step: u64, decay: bool) -> Self {
+        let (b1, b2) = (c.beta1, c.beta2);
+        Coefficients {
+            decay: if decay && c.weight_decay != 0.0 {
+                1.0 - lr * c.weight_decay
+            } else {
+                1.0
+            },
+            b1,
+            b2,
+            inv_bc2_sqrt: 1.0 / (1.0 - b2.powi(step as i32)).sqrt(),
+            eps: c.eps,
+            step_size: lr / (1.0 - b1.powi(step as i32)),
+        }
+    }
+}
+
+/// (θ, m, v) after one update, with candle's tensor ops.
+fn tensor_update(
+    var: &Var,
+    g: &Tensor,
+    st: &Moments,
+    k: &Coefficients,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let theta = var.as_tensor().detach();
+    let theta = if k.decay != 1.0 {
+        theta.affine(k.decay, 0.0)?
+    } else {
+        theta
+    };
+    let exp_avg = (st.exp_avg.affine(k.b1, 0.0)? + g.affine(1.0 - k.b1, 0.0)?)?;
+    let exp_avg_sq = (st.exp_avg_sq.affine(k.b2, 0.0)? + g.sqr()?.affine(1.0 - k.b2, 0.0)?)?;
+    let denom = exp_avg_sq.sqrt()?.affine(k.inv_bc2_sqrt, k.eps)?;
+    let update = exp_avg.div(&denom)?.affine(k.step_size, 0.0)?;
+    Ok(((theta - update)?, exp_avg, exp_avg_sq))
+}
+
+/// Whether `t` is contiguous f32 on the CPU (what the in-place update handles).
+fn cpu_f32(t: &Tensor) -> bool {
+    t.device().is_cpu() && t.dtype() == candle_core::DType::F32 && t.is_contiguous()
+}
+
+/// The f32 slice of a contiguous CPU storage.
+fn slice<'a>(
+    s: &'a candle_core::CpuStorage,
+    l: &candle_core::Layout,
+) -> candle_core::Result<&'a [f32]> {
+    match (s, l.contiguous_offsets()) {
+        (candle_core::CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
+        _ => candle_core::bail!("adamw: expected contiguous f32 storage"),
+    }
+}
+
+fn slice_mut<'a>(
+    s: &'a mut candle_core::CpuStorage,
+    l: &candle_core::Layout,
+) -> candle_core::Result<&'a mut [f32]> {
+    match (s, l.contiguous_offsets()) {
+        (candle_core::CpuStorage::F32(v), Some((a, b))) => Ok(&mut v[a..b]),
+        _ => candle_core::bail!("adamw: expected contiguous f32 storage"),
+    }
+}
+
+/// `m ← m·a + g·b` (or `v ← v·a + g²·b`), in place.
+struct MomentUpdate {
+    a: f32,
+    b: f32,
+    square: bool,
+}
+
+impl candle_core::InplaceOp2 for MomentUpdate {
+    fn name(&self) -> &'static str {
+        "adamw-moment"
+    }
+    fn cpu_fwd(
+        &self,
+        dst: &mut candle_core::CpuStorage,
+        dst_l: &candle_core::Layout,
+        g: &candle_core::CpuStorage,
+        gl: &candle_core::Layout,
+    ) -> candle_core::Result<()> {
+        let (m, g) = (slice_mut(dst, dst_l)?, slice(g, gl)?);
+        if m.len() != g.len() {
+            candle_core::bail!(
+                "adamw: moment of {} values, gradient of {}",
+                m.len(),
+                g.len()
+            );
+        }
+        for (m, &g) in m.iter_mut().zip(g) {
+            let g = if self.square { g * g } else { g };
+            *m = (*m * self.a + 0.0) + (g * self.b + 0.0);
+        }
+        Ok(())
+    }
+}
+
+/// `θ ← θ·decay − (m / (√v·ibc2 + eps))·step`, in place.
+struct ParamUpdate {
+    decay: Option<f32>,
+    ibc2: f32,
+    eps: f32,
+    step: f32,
+}
+
+impl candle_core::InplaceOp3 for ParamUpdate {
+    fn name(&self) -> &'static str {
+        "adamw-param"
+    }
+    fn cpu_fwd(
+        &self,
+        dst: &mut candle_core::CpuStorage,
+        dst_l: &candle_core::Layout,
+        m: &candle_core::CpuStorage,
+        ml: &candle_core::Layout,
+        v: &candle_core::CpuStorage,
+        vl: &candle_core::Layout,
+    ) -> candle_core::Result<()> {
+        let (theta, m, v) = (slice_mut(dst, dst_l)?, slice(m, ml)?, slice(v, vl)?);
+        if m.len() != theta.len() || v.len() != theta.len() {
+            candle_core::bail!("adamw: parameter and moments differ in size");
+        }
+        for ((t, &m), &v) in theta.iter_mut().zip(m).zip(v) {
+            let th = match self.decay {
+                Some(d) => *t * d + 0.0,
+                None => *t,
+            };
+            *t = th - ((m / (v.sqrt() * self.ibc2 + self.eps)) * self.step + 0.0);
+        }
+        Ok(())
+    }
+}
+
+/// The update of [`tensor_update`] in place, for contiguous f32 CPU tensors (false, nothing
+/// done, otherwise): three passes over the parameter and no allocation. Each step rounds as
+/// candle's f32 ops do (`affine(m, a)` is `x·(m as f32) + (a as f32)`), so both paths give
+/// the same bits. The moments are the optimizer's own tensors; the parameter is the `Var`'s
+/// storage, which `Var::set` would overwrite in place too.
+fn fused_update(var: &Var, g: &Tensor, st: &Moments, k: &Coefficients) -> Result<bool> {
+    let theta = var.as_tensor();
+    if ![theta, g, &st.exp_avg, &st.exp_avg_sq]
+        .into_iter()
+        .all(cpu_f32)
+    {
+        return Ok(false);
+    }
+    let f = |x: f64| x as f32;
+    let moment = |a: f64, square: bool| MomentUpdate {
+        a: f(a),
+        b: f(1.0 - a),
+        square,
+    };
+    st.exp_avg.inplace_op2(g, &moment(k.b1, false))?;
+    st.exp_avg_sq.inplace_op2(g, &moment(k.b2, true))?;
+    theta.inplace_op3(
+        &st.exp_avg,
+        &st.exp_avg_sq,
+        &ParamUpdate {
+            decay: (k.decay != 1.0).then(|| f(k.decay)),
+            ibc2: f(k.inv_bc2_sqrt),
+            eps: f(k.eps),
+            step: f(k.step_size),
+        },
+    )?;
+    Ok(true)
 }
 
 #[cfg(test)]
@@ -551,5 +740,48 @@ mod tests {
             ..Default::default()
         };
         assert!(bad.validate().unwrap_err().contains("weight_decay"));
+    }
+
+    /// The one-pass f32 update gives the same bits as the tensor ops, decayed or not, over
+    /// several steps (the moments carried along).
+    #[test]
+    fn fused_f32_update_equals_the_tensor_ops_bit_for_bit() {
+        use candle_core::{DType, Device};
+        let dev = Device::Cpu;
+        let config = AdamWConfig {
+            weight_decay: 0.01,
+            ..AdamWConfig::default()
+        };
+        for decay in [true, false] {
+            let var = Var::from_tensor(&Tensor::randn(0f32, 1.0, (7, 13), &dev).unwrap()).unwrap();
+            let mut st = Moments {
+                step: 0,
+                exp_avg: Tensor::zeros((7, 13), DType::F32, &dev).unwrap(),
+                exp_avg_sq: Tensor::zeros((7, 13), DType::F32, &dev).unwrap(),
+            };
+            for step in 1..=5u64 {
+                let g = Tensor::randn(0f32, 1.0, (7, 13), &dev).unwrap();
+                let k = Coefficients::new(&config, 2e-3, step, decay);
+                let (tt, tm, tv) = tensor_update(&var, &g, &st, &k).unwrap();
+                assert!(fused_update(&var, &g, &st, &k).unwrap());
+                let (ft, fm, fv) = (
+                    var.as_tensor().clone(),
+                    st.exp_avg.clone(),
+                    st.exp_avg_sq.clone(),
+                );
+                for (a, b) in [(&ft, &tt), (&fm, &tm), (&fv, &tv)] {
+                    let (a, b) = (a.flatten_all().unwrap(), b.flatten_all().unwrap());
+                    let bits = |t: Tensor| -> Vec<u32> {
+                        t.to_vec1::<f32>()
+                            .unwrap()
+                            .iter()
+                            .map(|x| x.to_bits())
+                            .collect()
+                    };
+                    assert_eq!(bits(a), bits(b), "decay {decay}, step {step}");
+                }
+                st.step = step;
+            }
+        }
     }
 }

@@ -23,6 +23,30 @@ use crate::robustness::{sweep, SweepOptions, SweepResult};
 use crate::train::{train, RunSpec, RunSummary, TrainOptions};
 use cobev_model::config::CameraNorm;
 
+/// Tells glibc's allocator to keep freed memory in the process instead of returning it to the
+/// OS (no trimming of the heap top, no mmap for large blocks). A training step frees nearly
+/// all it allocated; returned to the OS, the next step maps it afresh: tens of thousands of
+/// page faults per step at cpu_r18 scale (docs/performance.md, "Training step against
+/// PyTorch"), and for the paper-scale configs whose activations exceed glibc's 32 MB mmap
+/// threshold, every large activation. The cost: the resident size stays at its high-water
+/// mark until the process exits. Call it first thing in `main`; it leaves a setting the user
+/// made with `MALLOC_TRIM_THRESHOLD_` / `MALLOC_MMAP_MAX_` alone. A no-op off glibc.
+pub fn configure_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        let set = |k: &str| std::env::var_os(k).is_some();
+        // SAFETY: mallopt only changes allocator parameters; called before other threads.
+        unsafe {
+            if !set("MALLOC_TRIM_THRESHOLD_") {
+                libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+            }
+            if !set("MALLOC_MMAP_MAX_") {
+                libc::mallopt(libc::M_MMAP_MAX, 0);
+            }
+        }
+    }
+}
+
 /// Sizes the thread pools (rayon for loading and candle's elementwise ops, gemm through
 /// `RAYON_NUM_THREADS`). Only the first call in a process has an effect.
 pub fn configure_threads(n: Option<usize>) {
