@@ -47,6 +47,20 @@ pub fn configure_allocator() {
     }
 }
 
+/// On a machine of at most two cores, runs candle's own element-wise ops on the calling thread
+/// (`CANDLE_NUM_THREADS=1`) unless the environment says otherwise. candle 0.11 has a pool of
+/// its own for them beside rayon's, whose worker spins after each op: with two cores it took
+/// the core the project's rayon kernels (convolutions, pooling) needed next. Measured on the
+/// cpu_r18 training step at 2 threads, 3 alternating rounds: 1.39 s per step with candle's
+/// pool, 1.08 s without (docs/performance.md). Not measured on more cores, so left alone
+/// there. Call it in `main` before any tensor op (candle reads the variable once).
+pub fn configure_candle_threads() {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    if cores <= 2 && std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+}
+
 /// Sizes the thread pools (rayon for loading and candle's elementwise ops, gemm through
 /// `RAYON_NUM_THREADS`). Only the first call in a process has an effect.
 pub fn configure_threads(n: Option<usize>) {
