@@ -469,20 +469,17 @@ mod tests {
             }
             l
         };
+        let max_diff = |a: &Tensor, b: &Tensor| -> f64 {
+            let d = (a - b).unwrap().abs().unwrap().max_all().unwrap();
+            d.to_scalar::<f64>().unwrap()
+        };
         let (gs, ga) = (
             loss(&stacked).backward().unwrap(),
             loss(&apart).backward().unwrap(),
         );
         for (s, a) in stacked.iter().zip(&apart) {
             assert_eq!(s.dims(), a.dims());
-            let d = (s - a)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f64>()
-                .unwrap();
+            let d = max_diff(s, a);
             assert!(d < 1e-12, "{d}");
         }
         let mut vars: Vec<Tensor> = convs.iter().map(|c| c.weight.clone()).collect();
@@ -490,14 +487,7 @@ mod tests {
         vars.push(x.as_tensor().clone());
         for v in &vars {
             let (s, a) = (gs.get(v).unwrap(), ga.get(v).unwrap());
-            let d = (s - a)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f64>()
-                .unwrap();
+            let d = max_diff(s, a);
             assert!(d < 1e-10, "{d}");
         }
     }
