@@ -41,13 +41,26 @@ pub fn build(cfg: &DetectorConfig, seed: u64) -> Result<(VarMap, Detector)> {
 
 /// Refuses work whose estimated memory (`cobev_model::memory`) exceeds what this machine has
 /// available, before anything large is allocated: candle aborts on a failed allocation.
+/// `COBEV_MEMORY_CHECK=off` turns the refusal into a warning: the estimate is an upper bound
+/// (it over-states the cpu_r18 step by about 30 %), and a machine with swap, or someone
+/// measuring what a config really needs, may want to go past it.
 pub fn check_memory(need: u64, what: &str) -> Result<()> {
-    check_memory_against(need, available_memory(), what)
+    let off = std::env::var("COBEV_MEMORY_CHECK").as_deref() == Ok("off");
+    check_memory_against(need, available_memory(), what, off)
 }
 
-fn check_memory_against(need: u64, available: Option<u64>, what: &str) -> Result<()> {
+fn check_memory_against(need: u64, available: Option<u64>, what: &str, off: bool) -> Result<()> {
     use cobev_model::memory::gib;
     match available {
+        Some(avail) if need > avail && off => {
+            tracing::warn!(
+                "{what} needs about {} (the config's activation estimate), more than the {} \
+                 available; going on (COBEV_MEMORY_CHECK=off)",
+                gib(need),
+                gib(avail)
+            );
+            Ok(())
+        }
         Some(avail) if need > avail => Err(crate::PipelineError::invalid(format!(
             "{what} needs about {} (the config's activation estimate), more than the {} this \
              machine has available: use a smaller batch, input, grid or width",
@@ -385,15 +398,17 @@ mod memory_tests {
 
     #[test]
     fn work_that_does_not_fit_is_refused_with_both_figures() {
-        let e = check_memory_against(3 << 30, Some(1 << 30), "a training step of batch 4")
+        let e = check_memory_against(3 << 30, Some(1 << 30), "a training step of batch 4", false)
             .unwrap_err()
             .to_string();
         assert!(
             e.contains("batch 4") && e.contains("3.00 GiB") && e.contains("1.00 GiB"),
             "{e}"
         );
-        check_memory_against(1 << 30, Some(3 << 30), "x").unwrap();
-        check_memory_against(u64::MAX, None, "x").unwrap();
+        check_memory_against(1 << 30, Some(3 << 30), "x", false).unwrap();
+        check_memory_against(u64::MAX, None, "x", false).unwrap();
+        // COBEV_MEMORY_CHECK=off: a warning, not a refusal.
+        check_memory_against(3 << 30, Some(1 << 30), "x", true).unwrap();
         assert!(available_memory().is_none_or(|m| m > 0));
     }
 }
