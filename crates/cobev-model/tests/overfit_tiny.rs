@@ -173,6 +173,20 @@ fn tiny_config_overfits_two_synthetic_frames() {
     let mut losses = Vec::new();
     let mut solved_at = None;
     let mut ious = Vec::new();
+    // Inference mode: the running statistics as training left them (for the record), and
+    // re-estimated on the training frames (precise BN), which is what is asserted.
+    let eval_hits = |det: &Detector| {
+        det.forward_infer(&batch)
+            .unwrap()
+            .iter()
+            .zip(&gts)
+            .flat_map(|(d, g)| best_ious(d, g))
+            .filter(|&i| i > IOU)
+            .count()
+    };
+    let mut lagging = 0;
+    let mut recalibrated = 0;
+    let mut used = 0;
     let t_train = Instant::now();
     for step in 1..=MAX_STEPS {
         let loss = det.forward_train(&batch).unwrap();
@@ -223,28 +237,22 @@ fn tiny_config_overfits_two_synthetic_frames() {
             let hit = ious.iter().filter(|&&i| i > IOU).count();
             println!("  eval: {hit}/{n_gt} ground-truth boxes with 3D IoU > {IOU}");
             if hit == n_gt {
-                solved_at = Some(step);
-                break;
+                // Solved with batch statistics; inference mode must find them all too, or a
+                // box right at the IoU threshold can fall below it: train on until it does.
+                lagging = eval_hits(&det);
+                used = det
+                    .recalibrate_batch_norm(std::iter::once(Ok(batch.clone())))
+                    .unwrap();
+                recalibrated = eval_hits(&det);
+                if recalibrated == n_gt {
+                    solved_at = Some(step);
+                    break;
+                }
+                println!("  inference mode finds {recalibrated}/{n_gt}: training on");
             }
         }
     }
-    // Inference mode: the running statistics, first as training left them (for the record),
-    // then re-estimated on the training frames (precise BN), which is what is asserted.
-    let eval_hits = |det: &Detector| {
-        det.forward_infer(&batch)
-            .unwrap()
-            .iter()
-            .zip(&gts)
-            .flat_map(|(d, g)| best_ious(d, g))
-            .filter(|&i| i > IOU)
-            .count()
-    };
-    let lagging = eval_hits(&det);
     println!("  with the momentum running statistics: {lagging}/{n_gt} boxes with 3D IoU > {IOU}");
-    let used = det
-        .recalibrate_batch_norm(std::iter::once(Ok(batch.clone())))
-        .unwrap();
-    let recalibrated = eval_hits(&det);
     println!(
         "  with statistics re-estimated over {used} batch: {recalibrated}/{n_gt} boxes with 3D IoU > {IOU}"
     );
