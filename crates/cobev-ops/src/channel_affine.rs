@@ -7,7 +7,7 @@
 //! over contiguous planes: `dx = dy · s[c]`, `ds[c] = Σ dy · x`, `dt[c] = Σ dy`.
 
 use crate::dcn::{contiguous_slice, Real};
-use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// (channels, elements per (n, c) plane) of a `[N, C, …]` shape.
@@ -208,7 +208,7 @@ fn affine(x: &Tensor, scale: &Tensor, shift: &Tensor, relu: bool) -> Result<Tens
             x.dims()
         );
     }
-    let fast = x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64);
+    let fast = crate::relu::fast(x);
     if !fast {
         let mut shape = vec![1usize; x.rank()];
         shape[1] = c;
@@ -228,7 +228,7 @@ fn affine(x: &Tensor, scale: &Tensor, shift: &Tensor, relu: bool) -> Result<Tens
 mod tests {
     use super::*;
     use crate::gradcheck::{check_gradients, max_abs_diff, seeded_randn, GradCheckConfig};
-    use candle_core::Device;
+    use candle_core::{DType, Device};
 
     fn reference(x: &Tensor, s: &Tensor, t: &Tensor) -> Tensor {
         let mut shape = vec![1usize; x.rank()];

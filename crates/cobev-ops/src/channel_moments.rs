@@ -11,7 +11,7 @@
 //! depend on the thread count.
 
 use crate::dcn::contiguous_slice;
-use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// f32 / f64 with conversions through f64 (the accumulator type).
@@ -169,7 +169,7 @@ impl CustomOp2 for MomentsBackward {
 /// CPU f32/f64; other devices and dtypes use candle's reductions (same values).
 pub fn channel_moments(x: &Tensor) -> Result<Tensor> {
     let (_, c, _) = dims(x.shape())?;
-    if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) {
+    if crate::relu::fast(x) {
         return x.contiguous()?.apply_op1(ChannelMoments);
     }
     let m = x.elem_count() / c.max(1);
@@ -183,7 +183,7 @@ pub fn channel_moments(x: &Tensor) -> Result<Tensor> {
 mod tests {
     use super::*;
     use crate::gradcheck::{check_gradients, max_abs_diff, seeded_randn, GradCheckConfig};
-    use candle_core::Device;
+    use candle_core::{DType, Device};
 
     /// candle's reductions, as BatchNorm computed the statistics before.
     fn reference(x: &Tensor) -> Tensor {

@@ -102,7 +102,9 @@ pub(crate) fn relu_mask(grad: &Tensor, y: &Tensor) -> Result<Tensor> {
         .apply_op2_no_bwd(&y.contiguous()?, &ReluMask)
 }
 
-fn fast(x: &Tensor) -> bool {
+/// Whether the CPU kernels of this crate's element-wise ops handle `x` (CPU, f32 or f64);
+/// elsewhere they fall back to candle's ops.
+pub(crate) fn fast(x: &Tensor) -> bool {
     x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64)
 }
 

@@ -39,6 +39,19 @@ pub fn build(cfg: &DetectorConfig, seed: u64) -> Result<(VarMap, Detector)> {
     Ok((vm, det))
 }
 
+/// [`check_memory`] for a training step of `batch` samples of the detector built on `varmap`
+/// (its activations by the config's estimate, plus four f32 per stored tensor element).
+pub fn check_training_memory(cfg: &DetectorConfig, varmap: &VarMap, batch: usize) -> Result<()> {
+    let elems: usize = crate::checkpoint::varmap_tensors(varmap)
+        .values()
+        .map(|t| t.elem_count())
+        .sum();
+    check_memory(
+        cobev_model::memory::MemoryEstimate::of(cfg).training(batch, elems),
+        &format!("a training step of batch {batch}"),
+    )
+}
+
 /// Refuses work whose estimated memory (`cobev_model::memory`) exceeds what this machine has
 /// available, before anything large is allocated: candle aborts on a failed allocation.
 /// `COBEV_MEMORY_CHECK=off` turns the refusal into a warning: the estimate is an upper bound

@@ -260,14 +260,7 @@ pub fn train_config(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
     check_batch_size(cfg, train_ds.len())?;
     let opts = train_options(cfg, run);
     let (varmap, det) = build(&cfg.model, opts.seed)?;
-    let params: usize = crate::checkpoint::varmap_tensors(&varmap)
-        .values()
-        .map(|t| t.elem_count())
-        .sum();
-    crate::model::check_memory(
-        cobev_model::memory::MemoryEstimate::of(&cfg.model).training(opts.batch_size, params),
-        &format!("a training step of batch {}", opts.batch_size),
-    )?;
+    crate::model::check_training_memory(&cfg.model, &varmap, opts.batch_size)?;
     if let (Some(init), false) = (&run.init_from, run.resume) {
         let dir = crate::checkpoint::resolve(init)?;
         let st = crate::checkpoint::read_state(&dir)?;

@@ -10,6 +10,8 @@ use std::time::Instant;
 use candle_core::Var;
 use serde::Serialize;
 
+use cobev_ops::conv2d::bench::median;
+
 use crate::clip::{clip_grad_norm, grad_norm};
 use crate::config::TrainConfig;
 use crate::model::{build, DetectorTrainee, SampleLoader};
@@ -79,15 +81,6 @@ pub fn peak_rss_bytes() -> u64 {
         .unwrap_or(0)
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    match v.len() {
-        0 => f64::NAN,
-        n if n % 2 == 1 => v[n / 2],
-        n => 0.5 * (v[n / 2 - 1] + v[n / 2]),
-    }
-}
-
 /// Times `warmup + steps` training steps of `cfg` at `batch` samples (the config's batch size
 /// when `None`). The weights change every step (it is training); the batch does not.
 pub fn bench_train_step(
@@ -114,20 +107,9 @@ pub fn bench_train_step(
     }
     let seed = cfg.train.seed;
     let (varmap, det) = build(&cfg.model, seed)?;
-    let tensors = crate::checkpoint::varmap_tensors(&varmap);
-    let elems = |buffers: bool| -> usize {
-        tensors
-            .iter()
-            .filter(|(n, _)| buffers || !cobev_model::param_count::is_buffer(n))
-            .map(|(_, t)| t.elem_count())
-            .sum()
-    };
     // As `cobev model-info` counts them: BatchNorm statistics are not parameters.
-    let parameters = elems(false);
-    crate::model::check_memory(
-        cobev_model::memory::MemoryEstimate::of(&cfg.model).training(bs, elems(true)),
-        &format!("a training step of batch {bs}"),
-    )?;
+    let parameters = cobev_model::detector::varmap_table(&varmap).total();
+    crate::model::check_training_memory(&cfg.model, &varmap, bs)?;
     let loader = SampleLoader::new(Arc::clone(&ds), cfg.augmentation, cfg.model.clone());
     let seed0 = crate::loader::epoch_seed(seed, 0);
     if cfg.model.lifting.camera_norm == cobev_model::config::CameraNorm::Frozen {
@@ -186,7 +168,7 @@ pub fn bench_train_step(
         out.push(s);
     }
     let timed: Vec<&StepTiming> = out.iter().filter(|s| !s.warmup).collect();
-    let med = |f: fn(&StepTiming) -> f64| median(timed.iter().map(|s| f(s)).collect());
+    let med = |f: fn(&StepTiming) -> f64| median(&timed.iter().map(|s| f(s)).collect::<Vec<_>>());
     Ok(StepBenchReport {
         peer: "cobev",
         config: cfg.path.display().to_string(),
@@ -220,12 +202,5 @@ mod tests {
         std::hint::black_box(&v);
         assert!(minor_faults() > before, "no minor faults counted");
         assert!(peak_rss_bytes() >= 64 << 20);
-    }
-
-    #[test]
-    fn median_of_even_and_odd_counts() {
-        assert_eq!(median(vec![3.0, 1.0, 2.0]), 2.0);
-        assert_eq!(median(vec![4.0, 1.0, 2.0, 3.0]), 2.5);
-        assert!(median(Vec::new()).is_nan());
     }
 }

@@ -370,6 +370,14 @@ pub fn time_passes(s: &ConvShape, reps: usize) -> Result<[f64; 3]> {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn median_of_even_and_odd_counts() {
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), 2.5);
+        assert!(median(&[]).is_nan());
+    }
+
     use super::*;
 
     #[test]
