@@ -208,20 +208,34 @@ fn affine(x: &Tensor, scale: &Tensor, shift: &Tensor, relu: bool) -> Result<Tens
             x.dims()
         );
     }
-    let fast = crate::relu::fast(x);
-    if !fast {
-        let mut shape = vec![1usize; x.rank()];
-        shape[1] = c;
-        let y = x
-            .broadcast_mul(&scale.reshape(shape.as_slice())?)?
-            .broadcast_add(&shift.reshape(shape.as_slice())?)?;
-        return if relu { y.relu() } else { Ok(y) };
+    if !crate::dispatch::use_kernels(x) {
+        return channel_affine_generic(x, scale, shift, relu);
     }
     x.contiguous()?.apply_op3(
         &scale.to_dtype(x.dtype())?.contiguous()?,
         &shift.to_dtype(x.dtype())?.contiguous()?,
         ChannelAffine { relu },
     )
+}
+
+/// The device-generic [`channel_affine`] / [`channel_affine_relu`] (`relu`): broadcast ops and
+/// [`crate::relu::relu_generic`].
+pub fn channel_affine_generic(
+    x: &Tensor,
+    scale: &Tensor,
+    shift: &Tensor,
+    relu: bool,
+) -> Result<Tensor> {
+    let mut shape = vec![1usize; x.rank()];
+    shape[1] = x.dim(1)?;
+    let y = x
+        .broadcast_mul(&scale.to_dtype(x.dtype())?.reshape(shape.as_slice())?)?
+        .broadcast_add(&shift.to_dtype(x.dtype())?.reshape(shape.as_slice())?)?;
+    if relu {
+        crate::relu::relu_generic(&y)
+    } else {
+        Ok(y)
+    }
 }
 
 #[cfg(test)]

@@ -168,10 +168,16 @@ impl CustomOp2 for MomentsBackward {
 /// variance (÷ M, as BatchNorm normalises with). Gradients flow back to `x` through both.
 /// CPU f32/f64; other devices and dtypes use candle's reductions (same values).
 pub fn channel_moments(x: &Tensor) -> Result<Tensor> {
-    let (_, c, _) = dims(x.shape())?;
-    if crate::relu::fast(x) {
+    dims(x.shape())?;
+    if crate::dispatch::use_kernels(x) {
         return x.contiguous()?.apply_op1(ChannelMoments);
     }
+    channel_moments_generic(x)
+}
+
+/// The device-generic [`channel_moments`]: candle's reductions over `[C, M]`.
+pub fn channel_moments_generic(x: &Tensor) -> Result<Tensor> {
+    let (_, c, _) = dims(x.shape())?;
     let m = x.elem_count() / c.max(1);
     let xt = x.transpose(0, 1)?.reshape((c, m))?;
     let mean = xt.mean_keepdim(1)?;

@@ -260,6 +260,12 @@ pub fn fast_path_supported(x: &Tensor, w: &Tensor) -> bool {
         && w.dtype() == x.dtype()
 }
 
+/// Whether [`ConvBackend::Fast`] runs the kernels for these tensors: [`fast_path_supported`]
+/// and the process not sent down the generic path ([`crate::dispatch::ops_path`]).
+pub(crate) fn kernels_handle(x: &Tensor, w: &Tensor) -> bool {
+    fast_path_supported(x, w) && crate::dispatch::ops_path() == crate::dispatch::OpsPath::Kernels
+}
+
 /// `conv2d(x, w) (+ bias)` through the process-wide backend ([`conv_backend`]).
 pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, p: &Conv2dParams) -> Result<Tensor> {
     conv2d_with(conv_backend()?, x, w, bias, p)
@@ -273,7 +279,7 @@ pub fn conv2d_with(
     bias: Option<&Tensor>,
     p: &Conv2dParams,
 ) -> Result<Tensor> {
-    if backend == ConvBackend::Fast && fast_path_supported(x, w) {
+    if backend == ConvBackend::Fast && kernels_handle(x, w) {
         conv2d_fast(x, w, bias, p)
     } else {
         conv2d_candle(x, w, bias, p)
@@ -421,7 +427,7 @@ pub fn conv_transpose2d_with(
     bias: Option<&Tensor>,
     p: &ConvTranspose2dParams,
 ) -> Result<Tensor> {
-    if backend == ConvBackend::Fast && fast_path_supported(x, w) {
+    if backend == ConvBackend::Fast && kernels_handle(x, w) {
         conv_transpose2d_fast(x, w, bias, p)
     } else {
         conv_transpose2d_candle(x, w, bias, p)

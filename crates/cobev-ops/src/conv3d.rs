@@ -26,7 +26,7 @@ use std::sync::Mutex;
 
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Storage, Tensor, Var};
 
-use crate::conv2d::{conv2d, conv_backend, fast_path_supported, Conv2dParams, ConvBackend};
+use crate::conv2d::{conv2d, conv_backend, kernels_handle, Conv2dParams, ConvBackend};
 
 /// Stride and zero padding per axis (X, Y, Z).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -115,7 +115,9 @@ pub fn conv3d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, cfg: Conv3dConfig) 
         },
         _ => false,
     };
-    if single_tap || conv3d_mode() == Conv3dMode::Composed {
+    // The checkpoint node's forward hands out a CPU tensor; on other devices (and down the
+    // generic path) the composition runs under plain autograd.
+    if single_tap || conv3d_mode() == Conv3dMode::Composed || !crate::dispatch::use_kernels(x) {
         return conv3d_composed(x, w, bias, cfg);
     }
     let out = if x.track_op() || w.track_op() {
@@ -247,8 +249,7 @@ pub fn conv3d_composed(
     let xz = x.permute((4, 0, 1, 2, 3))?.contiguous()?;
     // Stock candle conv2d takes one stride for both axes: with different in-plane strides on
     // that backend, convolve at stride 1 and subsample.
-    let per_axis_ok =
-        sx == sy || (conv_backend()? == ConvBackend::Fast && fast_path_supported(&xz, w));
+    let per_axis_ok = sx == sy || (conv_backend()? == ConvBackend::Fast && kernels_handle(&xz, w));
     let plane = Conv2dParams {
         stride: if per_axis_ok { [sx, sy] } else { [1, 1] },
         padding: [px, py],

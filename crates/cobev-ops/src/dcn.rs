@@ -749,7 +749,8 @@ impl CustomOp3 for DeformConv2dBackwardOp {
 }
 
 /// Deformable convolution v1 (no mask, no bias): see the module docs for the exact semantics.
-/// Gradients flow to `x`, `offset` and `weight`.
+/// Gradients flow to `x`, `offset` and `weight`. CPU f32/f64 run the kernels, everything else
+/// [`deform_conv2d_generic`].
 pub fn deform_conv2d(
     x: &Tensor,
     offset: &Tensor,
@@ -757,21 +758,106 @@ pub fn deform_conv2d(
     cfg: &DeformConv2dConfig,
 ) -> Result<Tensor> {
     for (name, t) in [("x", x), ("offset", offset), ("weight", weight)] {
-        if !matches!(t.dtype(), DType::F32 | DType::F64) {
-            bail!(
-                "deform_conv2d: {name} is {:?}; only f32 and f64 are supported",
-                t.dtype()
-            );
+        if !t.dtype().is_float() {
+            bail!("deform_conv2d: {name} is {:?}, not a float", t.dtype());
         }
-        if !t.device().is_cpu() {
-            bail!("deform_conv2d: {name} is not on the CPU (no CUDA kernel yet)");
-        }
+    }
+    if offset.dtype() != x.dtype() || weight.dtype() != x.dtype() {
+        bail!(
+            "deform_conv2d: x, offset and weight must be of one dtype (all f32 or all f64), got \
+             {:?}, {:?}, {:?}",
+            x.dtype(),
+            offset.dtype(),
+            weight.dtype()
+        );
     }
     // Validate before building the graph, so shape errors name the arguments.
     Geometry::new(x.shape(), offset.shape(), weight.shape(), *cfg)?;
+    if !crate::dispatch::use_kernels_all(&[x, offset, weight]) {
+        return deform_conv2d_generic(x, offset, weight, cfg);
+    }
     x.contiguous()?.apply_op3(
         &offset.contiguous()?,
         &weight.contiguous()?,
         DeformConv2dOp { cfg: *cfg },
     )
+}
+
+/// The device-generic [`deform_conv2d`], from candle ops: the sample coordinates of every
+/// (deform group, tap, output pixel), their four bilinear corners as `gather`s from the flat
+/// feature planes (each corner's weight zeroed where the corner or the sample lies outside, the
+/// module docs' rule), the `[B, C·K, P]` columns, and one batched matmul per group. The corner
+/// indices come from `floor` of the detached coordinates, so the offset's gradient is the
+/// derivative of the bilinear weights, as in the kernel. Memory: about five column-sized
+/// tensors (the kernel keeps one).
+pub fn deform_conv2d_generic(
+    x: &Tensor,
+    offset: &Tensor,
+    weight: &Tensor,
+    cfg: &DeformConv2dConfig,
+) -> Result<Tensor> {
+    let g = Geometry::new(x.shape(), offset.shape(), weight.shape(), *cfg)?;
+    let (b, dg, k, p) = (g.b, g.dg(), g.k(), g.p());
+    let cpg = g.cin / dg; // channels per deform group
+    let (dev, dt) = (x.device(), x.dtype());
+    let (sh, sw) = g.cfg.stride;
+    let (ph, pw) = g.cfg.padding;
+    let (dh, dw) = g.cfg.dilation;
+    // Undeformed sample positions of tap (i, j) at output (ho, wo): [K, Ho, 1] and [K, 1, Wo].
+    let mut by = Vec::with_capacity(k * g.ho);
+    let mut bx = Vec::with_capacity(k * g.wo);
+    for i in 0..g.kh {
+        for j in 0..g.kw {
+            by.extend((0..g.ho).map(|o| (o * sh + i * dh) as f64 - ph as f64));
+            bx.extend((0..g.wo).map(|o| (o * sw + j * dw) as f64 - pw as f64));
+        }
+    }
+    let by = Tensor::from_vec(by, (k, g.ho, 1), dev)?.to_dtype(dt)?;
+    let bx = Tensor::from_vec(bx, (k, 1, g.wo), dev)?.to_dtype(dt)?;
+    let off = offset.reshape((b, dg, k, 2, g.ho, g.wo))?;
+    let py = off.narrow(3, 0, 1)?.squeeze(3)?.broadcast_add(&by)?; // [B, dg, K, Ho, Wo]
+    let px = off.narrow(3, 1, 1)?.squeeze(3)?.broadcast_add(&bx)?;
+    let (hf, wf) = (g.h as f64, g.w as f64);
+    let inside = |t: &Tensor, lo: f64, hi: f64| -> Result<Tensor> { t.gt(lo)?.mul(&t.lt(hi)?) };
+    // The sample itself must lie in (−1, H) × (−1, W).
+    let sample_in = inside(&py, -1.0, hf)?.mul(&inside(&px, -1.0, wf)?)?;
+    let y0 = py.detach().floor()?;
+    let x0 = px.detach().floor()?;
+    let ly = (&py - &y0)?;
+    let lx = (&px - &x0)?;
+    let (hy, hx) = (ly.affine(-1.0, 1.0)?, lx.affine(-1.0, 1.0)?);
+    let planes = x.reshape((b, dg, cpg, g.hw()))?;
+    let mut cols: Option<Tensor> = None;
+    for (cy, wy) in [(y0.clone(), &hy), ((&y0 + 1.0)?, &ly)] {
+        for (cx, wx) in [(x0.clone(), &hx), ((&x0 + 1.0)?, &lx)] {
+            // A corner is read only if it lies inside the plane.
+            let ok = inside(&cy, -0.5, hf - 0.5)?
+                .mul(&inside(&cx, -0.5, wf - 0.5)?)?
+                .mul(&sample_in)?;
+            let weight_c = wy.mul(wx)?.mul(&ok.to_dtype(dt)?)?; // [B, dg, K, Ho, Wo]
+            let idx = (cy.clamp(0.0, hf - 1.0)? * wf)?
+                .add(&cx.clamp(0.0, wf - 1.0)?)?
+                .to_dtype(DType::U32)?
+                .reshape((b, dg, 1, k * p))?
+                .broadcast_as((b, dg, cpg, k * p))?
+                .contiguous()?;
+            let v = planes
+                .gather(&idx, 3)?
+                .reshape((b, dg, cpg, k, p))?
+                .broadcast_mul(&weight_c.reshape((b, dg, 1, k, p))?)?;
+            cols = Some(match cols {
+                None => v,
+                Some(c) => (c + v)?,
+            });
+        }
+    }
+    let groups = g.cfg.groups;
+    let cols = cols
+        .expect("four corners")
+        .reshape((b, groups, g.cin_g() * k, p))?;
+    let w = weight
+        .reshape((1, groups, g.cout_g(), g.cin_g() * k))?
+        .broadcast_as((b, groups, g.cout_g(), g.cin_g() * k))?
+        .contiguous()?;
+    w.matmul(&cols)?.reshape((b, g.cout, g.ho, g.wo))
 }

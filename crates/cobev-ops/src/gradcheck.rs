@@ -109,6 +109,85 @@ pub fn seeded_uniform(
     Tensor::from_vec(v, shape, device)
 }
 
+/// How far two implementations of one function are apart on one input: their values and their
+/// gradients for one random cotangent (see [`compare_paths`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PathDiff {
+    /// max |a − b| of the outputs, and max |a| (the scale to judge it by).
+    pub value: (f64, f64),
+    /// Per input, the same pair for its gradient.
+    pub grads: Vec<(f64, f64)>,
+}
+
+impl PathDiff {
+    /// The largest error relative to its scale, over the value and every gradient.
+    pub fn max_rel(&self) -> f64 {
+        std::iter::once(self.value)
+            .chain(self.grads.iter().copied())
+            .map(|(d, s)| d / s.max(f64::MIN_POSITIVE))
+            .fold(0.0, f64::max)
+    }
+}
+
+/// Runs `a` on `inputs` and `b` on copies of them moved to `b_device`, backpropagates
+/// `Σ f(x) · R` (one seeded cotangent `R`) through both, and compares outputs and gradients on
+/// the CPU. This is how a device-generic path is held to the CPU kernels: on the CPU in the
+/// tests, on a GPU in `cobev device-check`.
+pub fn compare_paths<A, B>(
+    a: A,
+    b: B,
+    inputs: &[Tensor],
+    b_device: &Device,
+    seed: u64,
+) -> Result<PathDiff>
+where
+    A: Fn(&[Tensor]) -> Result<Tensor>,
+    B: Fn(&[Tensor]) -> Result<Tensor>,
+{
+    let run = |f: &dyn Fn(&[Tensor]) -> Result<Tensor>, dev: &Device| -> Result<_> {
+        let vars: Vec<Var> = inputs
+            .iter()
+            .map(|x| Var::from_tensor(&x.detach().to_device(dev)?))
+            .collect::<Result<_>>()?;
+        let xs: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+        let y = f(&xs)?;
+        let r = seeded_randn(y.dims(), seed, &Device::Cpu)?
+            .to_dtype(y.dtype())?
+            .to_device(dev)?;
+        let grads = (&y * &r)?.sum_all()?.backward()?;
+        let gs = vars
+            .iter()
+            .map(|v| match grads.get(v.as_tensor()) {
+                Some(g) => g.to_device(&Device::Cpu),
+                None => v.as_tensor().zeros_like()?.to_device(&Device::Cpu),
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok((y.to_device(&Device::Cpu)?, gs))
+    };
+    let (ya, ga) = run(
+        &a,
+        &inputs.first().map_or(Device::Cpu, |x| x.device().clone()),
+    )?;
+    let (yb, gb) = run(&b, b_device)?;
+    let pair = |a: &Tensor, b: &Tensor| -> Result<(f64, f64)> {
+        let scale = a
+            .to_dtype(DType::F64)?
+            .abs()?
+            .flatten_all()?
+            .max(0)?
+            .to_scalar::<f64>()?;
+        Ok((max_abs_diff(a, b)?, scale))
+    };
+    Ok(PathDiff {
+        value: pair(&ya, &yb)?,
+        grads: ga
+            .iter()
+            .zip(&gb)
+            .map(|(a, b)| pair(a, b))
+            .collect::<Result<_>>()?,
+    })
+}
+
 /// Checks the gradients of `f` with respect to every tensor of `inputs` (all f64).
 ///
 /// `f` must be a pure function of its inputs (train-mode BatchNorm is fine only if its running

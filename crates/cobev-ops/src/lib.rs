@@ -1,7 +1,8 @@
 //! CoBEV's candle custom ops. Each file holds one op with its forward, its backward and its
 //! finite-difference gradient test side by side; [`gradcheck`] is the shared f64 checker.
 //!
-//! All ops run on the CPU (f32 for training, f64 for gradient checks).
+//! Each op has CPU kernels (f32 for training, f64 for gradient checks) and a device-generic path
+//! of stock candle ops, which CUDA and other dtypes take ([`dispatch`]).
 
 pub mod alloc;
 pub mod channel_affine;
@@ -9,6 +10,7 @@ pub mod channel_moments;
 pub mod conv2d;
 pub mod conv3d;
 pub mod dcn;
+pub mod dispatch;
 pub mod gradcheck;
 pub mod maxpool;
 pub mod relu;

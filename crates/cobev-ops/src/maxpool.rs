@@ -205,17 +205,68 @@ impl CustomOp2 for MaxPool2dBackwardOp {
 }
 
 /// Max pooling with padding (`nn.MaxPool2d(kernel, stride, padding)`); gradients are correct
-/// for any kernel/stride combination.
+/// for any kernel/stride combination. CPU f32/f64 run the kernel, everything else
+/// [`max_pool2d_generic`].
 pub fn max_pool2d(x: &Tensor, cfg: &MaxPool2dConfig) -> Result<Tensor> {
-    if !matches!(x.dtype(), DType::F32 | DType::F64) {
-        bail!(
-            "max_pool2d: x is {:?}; only f32 and f64 are supported",
-            x.dtype()
-        );
-    }
-    if !x.device().is_cpu() {
-        bail!("max_pool2d: x is not on the CPU (no CUDA kernel yet)");
-    }
     dims(x.shape(), cfg)?;
+    if !crate::dispatch::use_kernels(x) {
+        return max_pool2d_generic(x, cfg);
+    }
     x.contiguous()?.apply_op1(MaxPool2dOp(*cfg))
+}
+
+/// The device-generic [`max_pool2d`]: the `k²` strided taps of the −∞-padded input (index_select
+/// per axis), their running maximum, and for each output the *first* tap (row-major) that
+/// reaches it, selected with `where_cond` — so the value and the whole gradient go to the
+/// kernel's winner, not split over ties as a chain of `maximum`s would. (A NaN does not win
+/// here as it does in the kernel: candle's comparisons are false for it.)
+pub fn max_pool2d_generic(x: &Tensor, cfg: &MaxPool2dConfig) -> Result<Tensor> {
+    let (_, shape) = dims(x.shape(), cfg)?;
+    let (b, c, h, w) = x.dims4()?;
+    let (ho, wo) = (shape.dims()[2], shape.dims()[3]);
+    let (k, s, p) = (cfg.kernel, cfg.stride, cfg.padding);
+    // −∞ border: p before, and after it as much as the last window reaches.
+    let pad = |x: &Tensor, dim: usize, n: usize, out: usize| -> Result<Tensor> {
+        let after = ((out - 1) * s + k).saturating_sub(n + p);
+        let border = |len: usize| -> Result<Tensor> {
+            let mut d = x.dims().to_vec();
+            d[dim] = len;
+            Tensor::full(f32::NEG_INFINITY, d, x.device())?.to_dtype(x.dtype())
+        };
+        let mut parts = Vec::with_capacity(3);
+        if p > 0 {
+            parts.push(border(p)?);
+        }
+        parts.push(x.clone());
+        if after > 0 {
+            parts.push(border(after)?);
+        }
+        let parts: Vec<&Tensor> = parts.iter().collect();
+        Tensor::cat(&parts, dim)
+    };
+    let xp = pad(&pad(x, 2, h, ho)?, 3, w, wo)?;
+    let strided = |t: &Tensor, dim: usize, start: usize, len: usize| -> Result<Tensor> {
+        let ids: Vec<u32> = (0..len).map(|j| (start + j * s) as u32).collect();
+        t.index_select(&Tensor::new(ids.as_slice(), t.device())?, dim)
+    };
+    let mut taps = Vec::with_capacity(k * k);
+    for i in 0..k {
+        let rows = strided(&xp, 2, i, ho)?;
+        for j in 0..k {
+            taps.push(strided(&rows, 3, j, wo)?);
+        }
+    }
+    let mut best = taps[0].detach();
+    for t in &taps[1..] {
+        best = best.maximum(&t.detach())?;
+    }
+    // Walk the taps in order; `taken` marks the outputs whose winner is already placed.
+    let mut out = taps[0].zeros_like()?;
+    let mut taken = Tensor::zeros((b, c, ho, wo), DType::U8, x.device())?;
+    for t in &taps {
+        let wins = t.eq(&best)?.gt(&taken)?;
+        out = wins.where_cond(t, &out)?;
+        taken = (&taken + &wins)?;
+    }
+    Ok(out)
 }

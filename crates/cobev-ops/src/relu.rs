@@ -6,7 +6,7 @@
 //! 0, as in PyTorch; candle's is 1).
 
 use crate::dcn::contiguous_slice;
-use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// Elements per parallel chunk: big enough that a task outweighs its scheduling.
@@ -102,25 +102,25 @@ pub(crate) fn relu_mask(grad: &Tensor, y: &Tensor) -> Result<Tensor> {
         .apply_op2_no_bwd(&y.contiguous()?, &ReluMask)
 }
 
-/// Whether the CPU kernels of this crate's element-wise ops handle `x` (CPU, f32 or f64);
-/// elsewhere they fall back to candle's ops.
-pub(crate) fn fast(x: &Tensor) -> bool {
-    x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64)
-}
-
-/// `max(x, 0)`; on the CPU in f32/f64 with the one-pass backward, elsewhere candle's ReLU.
+/// `max(x, 0)`; on the CPU in f32/f64 with the one-pass backward, elsewhere [`relu_generic`].
 pub fn relu(x: &Tensor) -> Result<Tensor> {
-    if !fast(x) {
-        return x.relu();
+    if !crate::dispatch::use_kernels(x) {
+        return relu_generic(x);
     }
     x.contiguous()?.apply_op1(Relu)
+}
+
+/// The device-generic ReLU: `x · [x > 0]`, so that its gradient is `dy · [x > 0]` with the
+/// kernels' (and PyTorch's) subgradient 0 at 0; candle's own `relu` would give 1 there.
+pub fn relu_generic(x: &Tensor) -> Result<Tensor> {
+    x.mul(&x.gt(0.0)?.to_dtype(x.dtype())?)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::gradcheck::{check_gradients, max_abs_diff, seeded_randn, GradCheckConfig};
-    use candle_core::Device;
+    use candle_core::{DType, Device};
 
     #[test]
     fn matches_candle_in_value_and_finite_differences_in_gradient() {

@@ -164,6 +164,9 @@ impl PoolingPlan {
 /// with respect to both `prob` and `ctx`.
 pub fn voxel_pooling(prob: &Tensor, ctx: &Tensor, plans: &[Arc<PoolingPlan>]) -> Result<Tensor> {
     let shapes = check_inputs(prob, ctx, plans)?;
+    if !crate::dispatch::use_kernels(prob) {
+        return voxel_pooling_generic(prob, ctx, plans);
+    }
     let prob = prob
         .reshape((shapes.b, shapes.v, shapes.bins, shapes.p))?
         .contiguous()?;
@@ -177,6 +180,51 @@ pub fn voxel_pooling(prob: &Tensor, ctx: &Tensor, plans: &[Arc<PoolingPlan>]) ->
             shapes,
         },
     )
+}
+
+/// The device-generic [`voxel_pooling`]: the plan's kept points only (never the full outer
+/// product), as `index_select`s of `prob` and of the channels-last `ctx`, their product, and one
+/// `index_add` into the `[B·voxels, C]` volume. Its memory is `kept × C` floats (at most the
+/// reference's outer product, usually far less), its gradient candle's (index_add ↔
+/// index_select). The points enter in the plan's order, which is the reference's flatten order
+/// within each voxel; a GPU's atomic adds may sum them in another order.
+pub fn voxel_pooling_generic(
+    prob: &Tensor,
+    ctx: &Tensor,
+    plans: &[Arc<PoolingPlan>],
+) -> Result<Tensor> {
+    let s = check_inputs(prob, ctx, plans)?;
+    let kept: usize = plans.iter().map(|p| p.kept()).sum();
+    let (mut point, mut row, mut vox) = (
+        Vec::with_capacity(kept),
+        Vec::with_capacity(kept),
+        Vec::with_capacity(kept),
+    );
+    for (b, plan) in plans.iter().enumerate() {
+        let (p0, r0, v0) = (b * s.v * s.bins * s.p, b * s.v * s.p, b * s.voxels);
+        for (voxel, w) in plan.offsets.windows(2).enumerate() {
+            for i in w[0] as usize..w[1] as usize {
+                point.push((p0 + plan.point[i] as usize) as u32);
+                row.push((r0 + plan.ctx_row[i] as usize) as u32);
+                vox.push((v0 + voxel) as u32);
+            }
+        }
+    }
+    let dev = prob.device();
+    let ids = |v: Vec<u32>| Tensor::from_vec(v, kept, dev);
+    let (point, row, vox) = (ids(point)?, ids(row)?, ids(vox)?);
+    let prob_k = prob.flatten_all()?.index_select(&point, 0)?;
+    let ctx_rows = ctx
+        .reshape((s.b, s.v, s.c, s.p))?
+        .transpose(2, 3)?
+        .reshape((s.b * s.v * s.p, s.c))?
+        .index_select(&row, 0)?;
+    let contrib = ctx_rows.broadcast_mul(&prob_k.unsqueeze(1)?)?;
+    Tensor::zeros((s.b * s.voxels, s.c), prob.dtype(), dev)?
+        .index_add(&vox, &contrib, 0)?
+        .reshape((s.b, s.voxels, s.c))?
+        .transpose(1, 2)?
+        .contiguous()
 }
 
 /// The same sums as [`voxel_pooling`], computed the way the reference does: materialise the
