@@ -29,6 +29,7 @@ enum Command {
     Classes(cmd::classes::Args),
     /// The main job: synthetic set, a few minutes of training, evaluation, overlays, analyses.
     Demo(cmd::demo::Args),
+    DeviceCheck(cmd::device_check::Args),
     /// Write a deployment bundle (folded BatchNorm, f32/f16 weights, fixed-camera tables).
     Export(cmd::export::Args),
     /// Evaluate KITTI-format prediction folders with a benchmark's protocol.
@@ -65,6 +66,7 @@ fn main() -> anyhow::Result<()> {
         Command::Ceiling(a) => cmd::ceiling::run(a),
         Command::Classes(a) => cmd::classes::run(a),
         Command::Demo(a) => cmd::demo::run(a),
+        Command::DeviceCheck(a) => cmd::device_check::run(a),
         Command::Eval(a) => cmd::eval::run(a),
         Command::Export(a) => cmd::export::run(a),
         Command::Infer(a) => cmd::infer::run(a),

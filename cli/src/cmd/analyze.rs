@@ -9,6 +9,8 @@ use super::eval::{write_json, InputArgs};
 /// AP by object distance or camera height, on prediction/GT folders (JSON table + PNG plot).
 #[derive(clap::Args)]
 pub struct Args {
+    #[command(flatten)]
+    pub device: super::DeviceArg,
     /// What to bin by: `range` (object distance) or `height` (camera height per frame).
     #[arg(long)]
     pub by: String,
@@ -197,6 +199,7 @@ fn run_checkpoints(a: &Args, by: BinBy) -> anyhow::Result<()> {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    a.device.select()?;
     let by = bin_by(&a)?;
     if !a.checkpoint.is_empty() {
         return run_checkpoints(&a, by);

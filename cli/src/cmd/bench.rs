@@ -5,7 +5,7 @@
 //! medians over interleaved repetitions, so compare ratios, not runs.
 
 use anyhow::Context;
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use cobev_data::augment::{BdaParams, IdaParams};
 use cobev_data::frames::{rigid, rot_y, CameraCalib, Vec3};
@@ -27,6 +27,8 @@ use std::time::Instant;
 
 #[derive(clap::Args)]
 pub struct Args {
+    #[command(flatten)]
+    pub device: super::DeviceArg,
     /// Repetitions per shape and backend (after one warm-up).
     #[arg(long, default_value_t = 3)]
     reps: usize,
@@ -80,6 +82,7 @@ fn load_average() -> String {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    a.device.select()?;
     anyhow::ensure!(a.reps > 0, "--reps must be at least 1");
     if a.model.as_deref() == Some("train-step") {
         return run_train_step(&a);
@@ -162,7 +165,7 @@ struct Net {
 impl Net {
     fn new(which: &str) -> candle_core::Result<Self> {
         let vars = VarMap::new();
-        let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
+        let vb = VarBuilder::from_varmap(&vars, DType::F32, &cobev_pipeline::device::current());
         let backbone = ResNet::new(ResNetConfig::image_backbone(50), vb.pp("backbone"))?;
         let neck_and_lifting = if which == "image" {
             let c = backbone.out_channels();
@@ -217,7 +220,7 @@ fn paper_detector() -> anyhow::Result<(Detector, Batch, VarMap)> {
     let vars = VarMap::new();
     let det = Detector::new(
         cfg.clone(),
-        VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu),
+        VarBuilder::from_varmap(&vars, DType::F32, &cobev_pipeline::device::current()),
     )?;
     let r0 = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
     let calib = CameraCalib {
@@ -234,9 +237,10 @@ fn paper_detector() -> anyhow::Result<(Detector, Batch, VarMap)> {
     let vector: Vec<f32> = cam.camera_vector().iter().map(|&v| v as f32).collect();
     let batch = Batch {
         ids: vec!["bench".into()],
-        images: (Tensor::rand(0f32, 1f32, (1, 3, h, w), &Device::Cpu)? - 0.5)?,
+        images: (Tensor::rand(0f32, 1f32, (1, 3, h, w), &cobev_pipeline::device::current())?
+            - 0.5)?,
         cameras: vec![cam],
-        camera_vectors: Tensor::from_vec(vector, (1, 27), &Device::Cpu)?,
+        camera_vectors: Tensor::from_vec(vector, (1, 27), &cobev_pipeline::device::current())?,
         gt: vec![Vec::new()],
         lift_targets: None,
     };
@@ -249,8 +253,13 @@ fn run_model(which: &str, a: &Args) -> anyhow::Result<()> {
     // (name, pass) pairs; every pass runs under both backends, interleaved.
     type Pass<'a> = Box<dyn Fn() -> candle_core::Result<()> + 'a>;
     let (net, detector);
-    let img = (Tensor::rand(0f32, 1f32, (1, 3, 864, 1536), &Device::Cpu)? - 0.5)?;
-    let camera = Tensor::rand(0f32, 1f32, (1, 27), &Device::Cpu)?;
+    let img = (Tensor::rand(
+        0f32,
+        1f32,
+        (1, 3, 864, 1536),
+        &cobev_pipeline::device::current(),
+    )? - 0.5)?;
+    let camera = Tensor::rand(0f32, 1f32, (1, 27), &cobev_pipeline::device::current())?;
     let passes: Vec<(&str, Pass)> = if which == "detector" {
         detector = paper_detector()?;
         let (det, batch, _) = &detector;

@@ -30,6 +30,8 @@ fn bundled_checkpoint() -> PathBuf {
 /// draw the detections and the range/height analyses, and print where everything went.
 #[derive(clap::Args)]
 pub struct Args {
+    #[command(flatten)]
+    pub device: super::DeviceArg,
     /// Run folder: data/, inspect/, train/, eval/, overlays/, analysis/ (train/ is recreated).
     #[arg(long, default_value = "runs/demo")]
     pub out: PathBuf,
@@ -133,6 +135,7 @@ fn step_overlays(
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    a.device.select()?;
     let t0 = Instant::now();
     let data = step_data(&a.out, a.seed)?;
     step_inspect(&a.out, &data)?;

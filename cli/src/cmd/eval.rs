@@ -145,6 +145,8 @@ pub fn write_json(path: &Path, v: &serde_json::Value) -> anyhow::Result<()> {
 #[derive(clap::Args)]
 pub struct Args {
     #[command(flatten)]
+    pub device: super::DeviceArg,
+    #[command(flatten)]
     pub input: InputArgs,
     /// Write the results as JSON (schema: data-specs/eval-json.md).
     #[arg(long)]
@@ -261,6 +263,7 @@ fn run_checkpoint(a: &Args, ckpt: &Path) -> anyhow::Result<()> {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    a.device.select()?;
     if let Some(ckpt) = a.model.checkpoint.clone() {
         return run_checkpoint(&a, &ckpt);
     }

@@ -6,6 +6,8 @@ use cobev_pipeline::export::{infer_images, load_bundle};
 /// (<out>/<stem>.png).
 #[derive(clap::Args)]
 pub struct Args {
+    #[command(flatten)]
+    pub device: super::DeviceArg,
     /// Bundle folder written by `cobev export`.
     #[arg(long)]
     pub bundle: PathBuf,
@@ -25,6 +27,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    a.device.select()?;
     cobev_pipeline::outdir::INFER.check(&a.out, a.force)?;
     let bundle = load_bundle(&a.bundle)?;
     let calib = match &a.camera {

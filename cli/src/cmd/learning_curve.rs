@@ -7,6 +7,8 @@ use cobev_pipeline::learning_curve::learning_curve;
 /// curve.png), per split.
 #[derive(clap::Args)]
 pub struct Args {
+    #[command(flatten)]
+    pub device: super::DeviceArg,
     /// The run's training config.
     #[arg(long)]
     pub config: PathBuf,
@@ -30,6 +32,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    a.device.select()?;
     let cfg = TrainConfig::from_file(&a.config)?;
     let splits = if a.split.is_empty() {
         vec!["val".to_string()]

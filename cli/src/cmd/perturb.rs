@@ -10,6 +10,8 @@ use cobev_pipeline::run::perturb_checkpoint;
 /// scale ~ N(1, 0.2), roll and pitch ~ N(0°, 1.67°), image warped consistently).
 #[derive(clap::Args)]
 pub struct Args {
+    #[command(flatten)]
+    pub device: super::DeviceArg,
     #[arg(long)]
     pub checkpoint: PathBuf,
     /// The training config of the checkpoint.
@@ -45,6 +47,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    a.device.select()?;
     // Before the sweep, not after it: a refused folder costs nothing.
     cobev_pipeline::outdir::PERTURB.check(&a.out, a.force)?;
     let cfg = TrainConfig::from_file(&a.config)?;

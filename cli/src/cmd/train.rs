@@ -8,6 +8,8 @@ use cobev_pipeline::run::{train_config, TrainRun};
 /// ida/bda/camera-perturbation augmentation, periodic validation, atomic checkpoints).
 #[derive(clap::Args)]
 pub struct Args {
+    #[command(flatten)]
+    pub device: super::DeviceArg,
     /// Training config (JSON; see docs/cli.md and configs/).
     #[arg(long)]
     pub config: PathBuf,
@@ -41,6 +43,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    a.device.select()?;
     let cfg = TrainConfig::from_file(&a.config)?;
     // A head class the training set does not have would silently stay untrained.
     let train_set = cfg.data.train.open()?;

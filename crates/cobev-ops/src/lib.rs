@@ -13,5 +13,6 @@ pub mod dcn;
 pub mod dispatch;
 pub mod gradcheck;
 pub mod maxpool;
+pub mod parity_cases;
 pub mod relu;
 pub mod voxel_pooling;

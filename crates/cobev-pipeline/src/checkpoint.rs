@@ -450,7 +450,7 @@ pub fn set_vars_strict(
     check_finite(tensors, source)?;
     for n in names {
         let var = &data[n];
-        let t = tensors[n].to_dtype(var.dtype())?;
+        let t = tensors[n].to_dtype(var.dtype())?.to_device(var.device())?;
         var.set(&t)?;
     }
     Ok(())

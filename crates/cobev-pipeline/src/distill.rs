@@ -21,7 +21,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{DType, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use cobev_data::kitti::KittiObject;
 use cobev_data::pcd::Point;
@@ -239,7 +239,7 @@ impl BatchLoader for LidarLoader {
             &augs,
             &self.ds.options().classes,
             &self.model,
-            &Device::Cpu,
+            &crate::device::current(),
         )?;
         Ok(LidarBatch { batch, clouds })
     }
@@ -322,7 +322,7 @@ impl TeacherTrainee {
     /// A teacher with seeded weights (detector, LiDAR branch and fuser on one `VarMap`).
     pub fn build(det: &DetectorConfig, t: &TeacherConfig, seed: u64) -> Result<(VarMap, Self)> {
         let vm = VarMap::new();
-        let vb = seeded_var_builder(&vm, seed, DType::F32, &Device::Cpu);
+        let vb = seeded_var_builder(&vm, seed, DType::F32, &crate::device::current());
         let d = DetectorTrainee::new(Detector::new(det.clone(), vb.clone())?, seed);
         let teacher = Teacher::new(d, t, &det.grid, det.convention, vb)?;
         Ok((vm, TeacherTrainee { teacher }))
@@ -555,7 +555,11 @@ pub fn load_teacher(path: &Path) -> Result<FrozenTeacher> {
         .into_iter()
         .map(|(k, t)| Ok((k, t.to_dtype(DType::F32)?)))
         .collect::<Result<HashMap<_, _>>>()?;
-    let teacher = build(VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu))?;
+    let teacher = build(VarBuilder::from_tensors(
+        tensors,
+        DType::F32,
+        &crate::device::current(),
+    ))?;
     Ok(FrozenTeacher {
         teacher,
         detector_config: dcfg,
@@ -584,7 +588,7 @@ impl StudentTrainee {
     ) -> Result<(VarMap, Self)> {
         let (vm, d) = build(det, seed)?;
         let adapter = if cfg.adapter {
-            let vb = seeded_var_builder(&vm, seed, DType::F32, &Device::Cpu);
+            let vb = seeded_var_builder(&vm, seed, DType::F32, &crate::device::current());
             let a = DistillAdapter::new(det.lifting.context_channels, vb.pp(ADAPTER_PREFIX))?;
             DistillAdapter::init_identity(&vm, ADAPTER_PREFIX)?;
             Some(a)

@@ -15,6 +15,8 @@
 //! * [`robustness`]: the paper's calibration-perturbation sweep.
 //! * [`bn_fold`]: folding eval-mode BatchNorm into the preceding convolution (export).
 //! * [`config`]: the training config file (model, data, augmentation, optimisation, eval).
+//! * [`device`]: the compute device (`--device cpu|cuda[:N]`).
+//! * [`device_check`]: `cobev device-check`, a device against the CPU kernels (ops, a step, timings).
 //! * [`distill`]: BEV feature distillation — the LiDAR + camera teacher's training, and a
 //!   student's training against a frozen teacher (docs/distillation.md).
 //! * [`model`]: the detector's seeded construction, checkpoint loading, training, loading and
@@ -32,6 +34,8 @@ pub mod ceiling;
 pub mod checkpoint;
 pub mod clip;
 pub mod config;
+pub mod device;
+pub mod device_check;
 pub mod distill;
 pub mod error;
 pub mod evaluation;

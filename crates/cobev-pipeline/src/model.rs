@@ -34,7 +34,7 @@ pub fn build(cfg: &DetectorConfig, seed: u64) -> Result<(VarMap, Detector)> {
         &format!("a forward pass of `{}`", cfg.name),
     )?;
     let vm = VarMap::new();
-    let vb = seeded_var_builder(&vm, seed, DType::F32, &Device::Cpu);
+    let vb = seeded_var_builder(&vm, seed, DType::F32, &crate::device::current());
     let det = Detector::new(cfg.clone(), vb)?;
     Ok((vm, det))
 }
@@ -58,6 +58,11 @@ pub fn check_training_memory(cfg: &DetectorConfig, varmap: &VarMap, batch: usize
 /// (it over-states the cpu_r18 step by about 30 %), and a machine with swap, or someone
 /// measuring what a config really needs, may want to go past it.
 pub fn check_memory(need: u64, what: &str) -> Result<()> {
+    if crate::device::on_gpu() {
+        // The activations live in the GPU's memory, which candle reports as an error (not an
+        // abort) when it runs out; the host's is not what limits the run.
+        return Ok(());
+    }
     let off = std::env::var("COBEV_MEMORY_CHECK").as_deref() == Ok("off");
     check_memory_against(need, available_memory(), what, off)
 }
@@ -275,7 +280,11 @@ impl SampleLoader {
                 )));
             };
             let vals: Vec<f32> = vals.iter().map(|&x| x as f32).collect();
-            v.set(&candle_core::Tensor::from_vec(vals, 27, &Device::Cpu)?.to_dtype(v.dtype())?)?;
+            v.set(
+                &candle_core::Tensor::from_vec(vals, 27, &Device::Cpu)?
+                    .to_dtype(v.dtype())?
+                    .to_device(v.device())?,
+            )?;
         }
         tracing::info!(
             samples = vectors.len(),
@@ -303,7 +312,7 @@ impl BatchLoader for SampleLoader {
             &augs,
             &self.ds.options().classes,
             &self.model,
-            &Device::Cpu,
+            &crate::device::current(),
         )
         .map_err(|e| {
             // The batch names the sample; the dataset knows the files its geometry came from.
@@ -376,7 +385,7 @@ impl<'a> DetectorPredictor<'a> {
             &augs,
             &self.classes,
             cfg,
-            &Device::Cpu,
+            &crate::device::current(),
         )?)
     }
 }

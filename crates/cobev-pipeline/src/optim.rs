@@ -336,11 +336,14 @@ impl AdamW {
             p.state = None;
         }
         for (i, step, m, v) in plan {
-            let dt = self.params[i].var.dtype();
+            let (dt, dev) = (
+                self.params[i].var.dtype(),
+                self.params[i].var.device().clone(),
+            );
             self.params[i].state = Some(Moments {
                 step,
-                exp_avg: m.to_dtype(dt)?,
-                exp_avg_sq: v.to_dtype(dt)?,
+                exp_avg: m.to_dtype(dt)?.to_device(&dev)?,
+                exp_avg_sq: v.to_dtype(dt)?.to_device(&dev)?,
             });
         }
         self.config = state.config;
