@@ -37,9 +37,17 @@ fn device_check_on_the_cpu_runs_every_op_and_a_training_step_through_the_generic
     assert!(stdout.contains("all checks passed"), "{stdout}");
     let r = json(&out);
     let ops = r["ops"].as_array().unwrap();
-    for op in ["relu", "max_pool2d", "conv2d", "conv3d", "deform_conv2d", "voxel_pooling"] {
+    for op in [
+        "relu",
+        "max_pool2d",
+        "conv2d",
+        "conv3d",
+        "deform_conv2d",
+        "voxel_pooling",
+    ] {
         assert!(
-            ops.iter().any(|o| o["name"].as_str().unwrap().starts_with(op)),
+            ops.iter()
+                .any(|o| o["name"].as_str().unwrap().starts_with(op)),
             "no {op} case"
         );
     }
@@ -48,7 +56,10 @@ fn device_check_on_the_cpu_runs_every_op_and_a_training_step_through_the_generic
         step["reference"]["loss"].as_f64().unwrap(),
         step["device"]["loss"].as_f64().unwrap(),
     );
-    assert!(a.is_finite() && a > 0.0 && (a - b).abs() <= 2e-3 * a, "{a} vs {b}");
+    assert!(
+        a.is_finite() && a > 0.0 && (a - b).abs() <= 2e-3 * a,
+        "{a} vs {b}"
+    );
     assert!(step["device"]["grad_norm"].as_f64().unwrap() > 0.0);
     assert_eq!(r["passed"], true);
 }
@@ -59,8 +70,17 @@ fn a_gpu_without_the_cuda_build_or_a_bad_device_is_a_clear_error() {
         return;
     }
     let e = fails(&["device-check", "--device", "cuda"]);
-    assert!(e.contains("without the `cuda` feature") && e.contains("build_cuda.sh"), "{e}");
-    let e = fails(&["train", "--config", "configs/train/tiny_synth.json", "--device", "cuda:1"]);
+    assert!(
+        e.contains("without the `cuda` feature") && e.contains("build_cuda.sh"),
+        "{e}"
+    );
+    let e = fails(&[
+        "train",
+        "--config",
+        "configs/train/tiny_synth.json",
+        "--device",
+        "cuda:1",
+    ]);
     assert!(e.contains("without the `cuda` feature"), "{e}");
     let res = Command::new(env!("CARGO_BIN_EXE_cobev"))
         .args(["eval", "--device", "tpu"])

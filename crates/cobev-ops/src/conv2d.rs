@@ -279,6 +279,11 @@ pub fn conv2d_with(
     bias: Option<&Tensor>,
     p: &Conv2dParams,
 ) -> Result<Tensor> {
+    if let Some(half) = crate::autocast::half_for(x) {
+        let bias = bias.map(|b| b.to_dtype(half)).transpose()?;
+        let y = conv2d_candle(&x.to_dtype(half)?, &w.to_dtype(half)?, bias.as_ref(), p)?;
+        return y.to_dtype(DType::F32);
+    }
     if backend == ConvBackend::Fast && kernels_handle(x, w) {
         conv2d_fast(x, w, bias, p)
     } else {
@@ -427,6 +432,11 @@ pub fn conv_transpose2d_with(
     bias: Option<&Tensor>,
     p: &ConvTranspose2dParams,
 ) -> Result<Tensor> {
+    if let Some(half) = crate::autocast::half_for(x) {
+        let bias = bias.map(|b| b.to_dtype(half)).transpose()?;
+        let y = conv_transpose2d_candle(&x.to_dtype(half)?, &w.to_dtype(half)?, bias.as_ref(), p)?;
+        return y.to_dtype(DType::F32);
+    }
     if backend == ConvBackend::Fast && kernels_handle(x, w) {
         conv_transpose2d_fast(x, w, bias, p)
     } else {

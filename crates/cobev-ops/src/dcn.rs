@@ -859,5 +859,12 @@ pub fn deform_conv2d_generic(
         .reshape((1, groups, g.cout_g(), g.cin_g() * k))?
         .broadcast_as((b, groups, g.cout_g(), g.cin_g() * k))?
         .contiguous()?;
-    w.matmul(&cols)?.reshape((b, g.cout, g.ho, g.wo))
+    match crate::autocast::half_for(&cols) {
+        Some(half) => w
+            .to_dtype(half)?
+            .matmul(&cols.to_dtype(half)?)?
+            .to_dtype(DType::F32)?
+            .reshape((b, g.cout, g.ho, g.wo)),
+        None => w.matmul(&cols)?.reshape((b, g.cout, g.ho, g.wo)),
+    }
 }

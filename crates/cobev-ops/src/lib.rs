@@ -5,6 +5,7 @@
 //! of stock candle ops, which CUDA and other dtypes take ([`dispatch`]).
 
 pub mod alloc;
+pub mod autocast;
 pub mod channel_affine;
 pub mod channel_moments;
 pub mod conv2d;

@@ -104,6 +104,8 @@ fn on_side<T>(side: &Side, f: impl FnOnce() -> Result<T>) -> Result<T> {
     set_ops_path(side.path);
     let out = f();
     set_ops_path(OpsPath::Kernels);
+    // A timed config may have turned mixed precision on; the comparisons run in f32.
+    cobev_ops::autocast::set_autocast(None)?;
     crate::device::select(DeviceSpec::Cpu)?;
     out
 }
@@ -218,6 +220,46 @@ fn check_ops(dev: &Device, other: &Side) -> Result<Vec<OpCheck>> {
             max_rel: d.max_rel(),
             tolerance,
             name: case.name,
+        });
+    }
+    out.extend(check_autocast(dev)?);
+    Ok(out)
+}
+
+/// Mixed precision: a 3×3 conv computed in bf16 / f16 on the device against f32 on the CPU
+/// (within the half type's rounding). candle's CPU matmul has no bf16, so on the CPU only f16
+/// is checked.
+fn check_autocast(dev: &Device) -> Result<Vec<OpCheck>> {
+    use cobev_ops::autocast::set_autocast;
+    use cobev_ops::conv2d::{conv2d, Conv2dParams};
+    let xs: Vec<Tensor> = [&[2usize, 32, 24, 20][..], &[32, 32, 3, 3], &[32]]
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            cobev_ops::gradcheck::seeded_randn(s, 50 + i as u64, &Device::Cpu)?.to_dtype(DType::F32)
+        })
+        .collect::<candle_core::Result<_>>()?;
+    let p = Conv2dParams::new(1, 1, 1, 1);
+    let conv = |v: &[Tensor]| conv2d(&v[0], &v[1], Some(&v[2]), &p);
+    let mut out = Vec::new();
+    let halves: &[(DType, f64)] = if dev.is_cpu() {
+        &[(DType::F16, 1e-2)]
+    } else {
+        &[(DType::BF16, 5e-2), (DType::F16, 1e-2)]
+    };
+    for &(half, tolerance) in halves {
+        let in_half = |v: &[Tensor]| {
+            set_autocast(Some(half))?;
+            let y = conv(v);
+            set_autocast(None)?;
+            y
+        };
+        let d = compare_paths(conv, in_half, &xs, dev, 7)?;
+        out.push(OpCheck {
+            name: format!("conv2d 3x3 32→32 autocast {half:?}"),
+            passed: d.max_rel() <= tolerance && d.max_rel() > 0.0,
+            max_rel: d.max_rel(),
+            tolerance,
         });
     }
     Ok(out)

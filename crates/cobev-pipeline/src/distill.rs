@@ -401,6 +401,7 @@ pub fn train_teacher(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
         ))
     })?;
     configure_threads(cfg.threads);
+    crate::run::configure_precision(cfg.train.precision)?;
     let train_ds = open_lidar_split(&cfg.data.train)?;
     let val_ds = match &cfg.data.val {
         Some(v) => Some(open_lidar_split(v)?),
@@ -662,6 +663,7 @@ pub fn train_student(cfg: &TrainConfig, run: &TrainRun, teacher: &Path) -> Resul
         )));
     }
     configure_threads(cfg.threads);
+    crate::run::configure_precision(cfg.train.precision)?;
     let frozen = load_teacher(teacher)?;
     check_alignment(&cfg.model, &frozen.detector_config)?;
     tracing::info!("teacher: {}", frozen.checkpoint.display());

@@ -61,6 +61,25 @@ pub fn configure_candle_threads() {
     }
 }
 
+/// Turns `train.precision` into the ops' autocast: on a GPU the convolutions then run in
+/// bf16 / f16; on the CPU (where candle's half convs are slower, and bf16 ones missing) the run
+/// stays f32, with a warning.
+pub fn configure_precision(p: crate::train::Precision) -> Result<()> {
+    let half = p.half();
+    if half.is_some() && !crate::device::on_gpu() {
+        tracing::warn!(
+            "train.precision = {p:?} applies on a GPU (--device cuda); this CPU run trains in f32"
+        );
+        cobev_ops::autocast::set_autocast(None)?;
+        return Ok(());
+    }
+    cobev_ops::autocast::set_autocast(half)?;
+    if let Some(d) = half {
+        tracing::info!("mixed precision: convolutions in {d:?}, weights and losses in f32");
+    }
+    Ok(())
+}
+
 /// Sizes the thread pools (rayon for loading and candle's elementwise ops, gemm through
 /// `RAYON_NUM_THREADS`). Only the first call in a process has an effect.
 pub fn configure_threads(n: Option<usize>) {
@@ -246,6 +265,7 @@ pub fn train_config(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
         );
     }
     configure_threads(cfg.threads);
+    configure_precision(cfg.train.precision)?;
     let train_ds = Arc::new(supervised_spec(cfg).open()?);
     check_files(&train_ds)?;
     let val_ds = match &cfg.data.val {

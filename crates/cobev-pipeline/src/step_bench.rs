@@ -97,6 +97,7 @@ pub fn bench_train_step(
         )));
     }
     crate::run::configure_threads(cfg.threads);
+    crate::run::configure_precision(cfg.train.precision)?;
     let ds = Arc::new(crate::run::supervised_spec(cfg).open()?);
     if ds.len() < bs {
         return Err(PipelineError::invalid(format!(

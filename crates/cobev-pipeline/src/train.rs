@@ -93,6 +93,35 @@ pub struct TrainOptions {
     pub max_steps: Option<u64>,
     /// Loaded batches kept ready ahead of the loop.
     pub prefetch: usize,
+    /// `f32`, or mixed precision `bf16` / `f16`: the convolutions in half precision, weights,
+    /// losses and gradients in f32 (`cobev_ops::autocast`). On a GPU only; the CPU trains in f32.
+    #[serde(skip_serializing_if = "Precision::is_f32")]
+    pub precision: Precision,
+}
+
+/// `train.precision`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    #[default]
+    F32,
+    Bf16,
+    F16,
+}
+
+impl Precision {
+    pub fn is_f32(&self) -> bool {
+        *self == Precision::F32
+    }
+
+    /// The autocast dtype (`None` for f32).
+    pub fn half(self) -> Option<candle_core::DType> {
+        match self {
+            Precision::F32 => None,
+            Precision::Bf16 => Some(candle_core::DType::BF16),
+            Precision::F16 => Some(candle_core::DType::F16),
+        }
+    }
 }
 
 impl Default for TrainOptions {
@@ -113,6 +142,7 @@ impl Default for TrainOptions {
             val_every_epochs: 1,
             max_steps: None,
             prefetch: 2,
+            precision: Precision::F32,
         }
     }
 }

@@ -471,3 +471,23 @@ fn resume_refuses_config_changes_that_alter_the_trace_unless_allowed() {
     assert_eq!(checkpoint::list(dir.path()).unwrap(), before);
     assert_eq!(go(12, cfg(0.05, 12), true).unwrap(), 12);
 }
+
+#[test]
+fn precision_defaults_to_f32_and_names_its_choices() {
+    let o: TrainOptions = serde_json::from_str("{}").unwrap();
+    assert_eq!(o.precision, Precision::F32);
+    // An f32 config serialises as before the field existed (checkpoints compare configs).
+    assert!(!serde_json::to_string(&o).unwrap().contains("precision"));
+    let o: TrainOptions = serde_json::from_str(r#"{"precision": "bf16"}"#).unwrap();
+    assert_eq!(o.precision.half(), Some(DType::BF16));
+    assert!(serde_json::to_string(&o)
+        .unwrap()
+        .contains(r#""precision":"bf16""#));
+    let e = serde_json::from_str::<TrainOptions>(r#"{"precision": "fp8"}"#)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("f32") && e.contains("bf16") && e.contains("f16"),
+        "{e}"
+    );
+}
