@@ -12,11 +12,9 @@
 //! (`COBEV_OPS=generic`), which is what CI can check without a GPU.
 
 use std::collections::BTreeMap;
-use std::sync::Arc;
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var};
-use cobev_model::batch::Batch;
 use cobev_ops::dispatch::{ops_path, set_ops_path, OpsPath};
 use cobev_ops::gradcheck::compare_paths;
 use cobev_ops::parity_cases::op_cases;
@@ -25,9 +23,9 @@ use serde::Serialize;
 use crate::clip::grad_norm;
 use crate::config::TrainConfig;
 use crate::device::DeviceSpec;
-use crate::model::{build, DetectorTrainee, SampleLoader};
-use crate::train::{BatchLoader, TrainModel};
-use crate::{PipelineError, Result};
+use crate::step_bench::seeded_batch;
+use crate::train::TrainModel;
+use crate::Result;
 
 /// Allowed relative difference of an op's f32 value or gradient on a GPU (different summation
 /// orders in cuBLAS, atomics in index_add / scatter-add).
@@ -265,31 +263,8 @@ fn check_autocast(dev: &Device) -> Result<Vec<OpCheck>> {
     Ok(out)
 }
 
-/// The first batch of the config's training split and a seeded model on the selected device.
-fn setup(cfg: &TrainConfig, bs: usize) -> Result<(candle_nn::VarMap, DetectorTrainee, Batch)> {
-    crate::run::configure_threads(cfg.threads);
-    let ds = Arc::new(crate::run::supervised_spec(cfg).open()?);
-    if ds.len() < bs {
-        return Err(PipelineError::invalid(format!(
-            "device check: the training split of {} has {} samples, fewer than a batch of {bs}",
-            cfg.path.display(),
-            ds.len()
-        )));
-    }
-    let seed = cfg.train.seed;
-    let (varmap, det) = build(&cfg.model, seed)?;
-    crate::model::check_training_memory(&cfg.model, &varmap, bs)?;
-    let loader = SampleLoader::new(Arc::clone(&ds), cfg.augmentation, cfg.model.clone());
-    let seed0 = crate::loader::epoch_seed(seed, 0);
-    if cfg.model.lifting.camera_norm == cobev_model::config::CameraNorm::Frozen {
-        loader.set_camera_norm_stats(&varmap, ds.len().min(32), seed0)?;
-    }
-    let batch = loader.load(&(0..bs).collect::<Vec<_>>(), seed0)?;
-    Ok((varmap, DetectorTrainee::new(det, seed), batch))
-}
-
 fn one_step(cfg: &TrainConfig, bs: usize) -> Result<StepSide> {
-    let (varmap, trainee, batch) = setup(cfg, bs)?;
+    let (varmap, trainee, batch) = seeded_batch(cfg, bs, "device check")?;
     let vars: Vec<Var> = trainee
         .trainable_vars(&varmap)
         .into_iter()
@@ -322,7 +297,7 @@ fn time_config(
     bs: usize,
     timed: usize,
 ) -> Result<Timing> {
-    let (_, trainee, one) = setup(cfg, 1)?;
+    let (_, trainee, one) = seeded_batch(cfg, 1, "device check")?;
     let det = trainee.into_inner();
     let mut fwd = Vec::with_capacity(timed);
     for i in 0..=timed {

@@ -8,6 +8,8 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use candle_core::Var;
+use candle_nn::VarMap;
+use cobev_model::batch::Batch;
 use serde::Serialize;
 
 use cobev_ops::conv2d::bench::median;
@@ -81,6 +83,36 @@ pub fn peak_rss_bytes() -> u64 {
         .unwrap_or(0)
 }
 
+/// A detector seeded by the config on the selected device and the first `bs` samples of its
+/// training split as one augmented batch: what a step benchmark or check repeats. `what` names
+/// the caller in errors.
+pub(crate) fn seeded_batch(
+    cfg: &TrainConfig,
+    bs: usize,
+    what: &str,
+) -> Result<(VarMap, DetectorTrainee, Batch)> {
+    crate::run::configure_threads(cfg.threads);
+    let ds = Arc::new(crate::run::supervised_spec(cfg).open()?);
+    if ds.len() < bs {
+        return Err(PipelineError::invalid(format!(
+            "{what}: the training split of {} has {} samples, fewer than a batch of {bs}",
+            cfg.path.display(),
+            ds.len()
+        )));
+    }
+    let seed = cfg.train.seed;
+    let (varmap, det) = build(&cfg.model, seed)?;
+    crate::model::check_training_memory(&cfg.model, &varmap, bs)?;
+    let loader = SampleLoader::new(Arc::clone(&ds), cfg.augmentation, cfg.model.clone());
+    let seed0 = crate::loader::epoch_seed(seed, 0);
+    if cfg.model.lifting.camera_norm == cobev_model::config::CameraNorm::Frozen {
+        // A few samples suffice: the statistics change the values, not the work.
+        loader.set_camera_norm_stats(&varmap, ds.len().min(32), seed0)?;
+    }
+    let batch = loader.load(&(0..bs).collect::<Vec<_>>(), seed0)?;
+    Ok((varmap, DetectorTrainee::new(det, seed), batch))
+}
+
 /// Times `warmup + steps` training steps of `cfg` at `batch` samples (the config's batch size
 /// when `None`). The weights change every step (it is training); the batch does not.
 pub fn bench_train_step(
@@ -96,29 +128,10 @@ pub fn bench_train_step(
              steps (at least 1)"
         )));
     }
-    crate::run::configure_threads(cfg.threads);
     crate::run::configure_precision(cfg.train.precision)?;
-    let ds = Arc::new(crate::run::supervised_spec(cfg).open()?);
-    if ds.len() < bs {
-        return Err(PipelineError::invalid(format!(
-            "train-step bench: the training split of {} has {} samples, fewer than a batch of {bs}",
-            cfg.path.display(),
-            ds.len()
-        )));
-    }
-    let seed = cfg.train.seed;
-    let (varmap, det) = build(&cfg.model, seed)?;
+    let (varmap, trainee, data) = seeded_batch(cfg, bs, "train-step bench")?;
     // As `cobev model-info` counts them: BatchNorm statistics are not parameters.
     let parameters = cobev_model::detector::varmap_table(&varmap).total();
-    crate::model::check_training_memory(&cfg.model, &varmap, bs)?;
-    let loader = SampleLoader::new(Arc::clone(&ds), cfg.augmentation, cfg.model.clone());
-    let seed0 = crate::loader::epoch_seed(seed, 0);
-    if cfg.model.lifting.camera_norm == cobev_model::config::CameraNorm::Frozen {
-        // A few samples suffice: the statistics change the values, not the work.
-        loader.set_camera_norm_stats(&varmap, ds.len().min(32), seed0)?;
-    }
-    let data = loader.load(&(0..bs).collect::<Vec<_>>(), seed0)?;
-    let trainee = DetectorTrainee::new(det, seed);
     let mut opt = AdamW::new(
         trainee.trainable_vars(&varmap),
         cfg.train.optimizer,
