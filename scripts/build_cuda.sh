@@ -180,7 +180,7 @@ log "dist/$bin_name: $(size "dist/$bin_name") stripped, $(size "dist/$bin_name.u
 rm "dist/$bin_name.unstripped"
 # The device machines take the working tree plus carried files up to 64 MiB, and the tree
 # is ~56 MiB already: the .xz (~8 MiB) is the form that fits.
-xz -T0 -6 -k -f "dist/$bin_name"
+xz -T1 -9e -k -f "dist/$bin_name" # one thread: one block, the smallest file
 log "dist/$bin_name.xz: $(size "dist/$bin_name.xz")"
 {
     echo "binary: dist/$bin_name ($(git describe --always --dirty 2>/dev/null || echo '?'))"
