@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU check of issue 14, for a machine with an NVIDIA GPU, no Rust toolchain and no network:
-# a prebuilt, stripped CUDA binary (scripts/build_cuda.sh makes dist/cobev-cuda) and this
-# repository's configs are all it needs. Within about five minutes it runs
+# a prebuilt, stripped CUDA binary (scripts/build_cuda.sh makes dist/cobev-cuda and its .xz),
+# the driver, CUDA 13's libraries and this repository's configs are all it needs. Within about five minutes it runs
 #   1. every custom op's case on the GPU against the CPU kernels (values and gradients), and
 #      the bf16 / f16 convolutions against f32;
 #   2. one training step (losses, gradient norm) of the tiny config and of the DAIR-V2X-I R50
@@ -15,34 +15,56 @@
 #   DEVICE=cpu R50=0 scripts/gpu_check.sh target/release/cobev   # a dry run on a CPU machine
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
-BIN="$(realpath "${1:-$ROOT/dist/cobev-cuda}")"
+BIN="${1:-$ROOT/dist/cobev-cuda}"
 OUT="${2:-$ROOT/runs/gpu-check}"
 DEVICE="${DEVICE:-cuda}"
 TIMED="${TIMED:-3}"
 export RUST_LOG="${RUST_LOG:-info}"
 # The CPU reference of the R50 step needs ~14 GB; the estimate the check applies is twice that.
 export COBEV_MEMORY_CHECK="${COBEV_MEMORY_CHECK:-off}"
+mkdir -p "$OUT"
 
+# The stripped binary is 59 MiB; what travels to a GPU machine beside the tree is its .xz.
+if [ ! -e "$BIN" ] && [ -e "$BIN.xz" ]; then BIN="$BIN.xz"; fi
+case "$BIN" in
+    *.xz)
+        unpacked="$OUT/$(basename "${BIN%.xz}")"
+        if command -v xz > /dev/null; then
+            xz -dc "$BIN" > "$unpacked"
+        else
+            python3 -c 'import lzma,shutil,sys; shutil.copyfileobj(lzma.open(sys.argv[1]), open(sys.argv[2], "wb"))' "$BIN" "$unpacked"
+        fi
+        chmod +x "$unpacked"
+        BIN="$unpacked" ;;
+esac
 [ -x "$BIN" ] || { echo "no CUDA binary at $BIN (build it with scripts/build_cuda.sh)" >&2; exit 2; }
+BIN="$(realpath "$BIN")"
 
-# The binary links libcublas, libcublasLt, libcurand and libnvrtc of CUDA 12/13 and dlopens
-# nothing else; libcuda.so.1 comes with the driver. Where the loader cannot find them, look in
-# the usual places: a CUDA toolkit, and pip's nvidia-* wheels (e.g. those PyTorch installs).
-missing() { ldd "$BIN" | grep -q "not found"; }
-if missing; then
-    for d in "${CUDA_HOME:-/usr/local/cuda}"/lib64 /usr/local/cuda*/lib64 /usr/lib/x86_64-linux-gnu \
-             $(python3 -c 'import site,sys; print(" ".join(site.getsitepackages()))' 2>/dev/null | \
-               xargs -n1 -I{} sh -c 'ls -d {}/nvidia/*/lib 2>/dev/null' || true); do
-        [ -d "$d" ] && export LD_LIBRARY_PATH="$d${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
-    done
+# The binary needs the driver's libcuda.so.1 and CUDA 13's libcudart, libcublas(Lt) and
+# libcurand (docs/gpu.md, "Running on a GPU machine"). An explicit COBEV_CUDA_LIBS wins; then
+# a pip-installed CUDA 13 next to python3 (e.g. PyTorch's cu130 wheels); then a system toolkit.
+cuda_libs=${COBEV_CUDA_LIBS:-}
+if [ -z "$cuda_libs" ]; then
+    cuda_libs=$(python3 - <<'PY' 2>/dev/null || true
+import os, nvidia
+for p in nvidia.__path__:
+    for sub in ("cu13/lib", "cudnn/lib"):
+        if os.path.isdir(os.path.join(p, sub)):
+            print(os.path.join(p, sub))
+PY
+)
+    cuda_libs=$(echo $cuda_libs | tr ' ' ':')
 fi
-if missing; then
-    echo "the CUDA binary cannot find these libraries (set LD_LIBRARY_PATH):" >&2
+if [ -z "$cuda_libs" ] && [ -e /usr/local/cuda/lib64/libcublas.so.13 ]; then
+    cuda_libs=/usr/local/cuda/lib64
+fi
+export LD_LIBRARY_PATH="$cuda_libs${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+if ldd "$BIN" | grep -q "not found"; then
+    echo "the CUDA binary cannot find these libraries (set COBEV_CUDA_LIBS or LD_LIBRARY_PATH):" >&2
     ldd "$BIN" | grep "not found" >&2
     exit 2
 fi
 
-mkdir -p "$OUT"
 { nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>/dev/null || echo "nvidia-smi: not available"; } \
     | tee "$OUT/gpu.txt"
 nproc | sed 's/^/cpu cores: /' | tee -a "$OUT/gpu.txt"
