@@ -33,6 +33,8 @@ enum Command {
     Export(cmd::export::Args),
     /// Evaluate KITTI-format prediction folders with a benchmark's protocol.
     Eval(cmd::eval::Args),
+    /// Read official PyTorch weights (Lightning .ckpt, torchvision .pth) into a checkpoint.
+    Import(cmd::import::Args),
     /// Run a deployment bundle on images (KITTI rows and overlay PNGs).
     Infer(cmd::infer::Args),
     /// Print a frame's calibration and objects; write its boxes on the image and in BEV (PNG).
@@ -67,6 +69,7 @@ fn main() -> anyhow::Result<()> {
         Command::Demo(a) => cmd::demo::run(a),
         Command::Eval(a) => cmd::eval::run(a),
         Command::Export(a) => cmd::export::run(a),
+        Command::Import(a) => cmd::import::run(a),
         Command::Infer(a) => cmd::infer::run(a),
         Command::Inspect(a) => cmd::inspect::run(a),
         Command::LearningCurve(a) => cmd::learning_curve::run(a),

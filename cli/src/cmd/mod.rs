@@ -5,6 +5,7 @@ pub mod classes;
 pub mod demo;
 pub mod eval;
 pub mod export;
+pub mod import;
 pub mod infer;
 pub mod inspect;
 pub mod learning_curve;

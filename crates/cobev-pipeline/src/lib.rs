@@ -22,6 +22,8 @@
 //! * [`run`]: one entry point per `cobev` subcommand.
 //! * [`export`]: deployment bundles (folded BatchNorm, f32/f16 weights, fixed-camera index
 //!   tables) and running them on images.
+//! * [`import`]: official PyTorch weights (Lightning `.ckpt`, torchvision `.pth`) read without
+//!   Python, mapped, checked and written as a checkpoint.
 //! * [`ceiling`]: a config's geometric ceiling (ground truth snapped to its frustum and bins).
 //! * [`learning_curve`]: every checkpoint of a run evaluated, AP against the step (JSON, PNG).
 //! * [`analysis`]: range- and camera-height-binned AP of one or several models on one figure.
@@ -36,6 +38,7 @@ pub mod distill;
 pub mod error;
 pub mod evaluation;
 pub mod export;
+pub mod import;
 pub mod inference;
 pub mod init;
 pub mod learning_curve;
