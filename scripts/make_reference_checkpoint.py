@@ -42,13 +42,13 @@ from (CoBEV at 2b1d463, BEVHeight at dfc9cba, mmdet 2.19, mmdet3d 0.18.1):
   `torchvision.models.resnet18()`.
 * `backbone.img_neck.`: mmdet3d `SECONDFPN` (`lss_fpn_hd3d.py:338`): `deblocks.i.0.weight`
   (Conv2d for stride < 1, ConvTranspose2d otherwise, no bias) and `deblocks.i.1.*` (BN).
-* `backbone.depth_height_net.`: `DepthHeightNet` (`lss_fpn_hd3d.py:170-236`, line 339): the
+* `backbone.depth_height_net.`: `DepthHeightNet` (`lss_fpn_hd3d.py:170-289`, built at line 339): the
   fixture's keys, which are the module's own state_dict keys.
 * `backbone.depth_height_feature_fuse.`: `VisFuser(80, 80)` (line 341) or, in
   `lss_fpn_hd3d_ablations.py:347-348`, `CFSFusion(80, 80)`; the fixture's keys.
   The official code writes the literal 80, which equals `output_channels` in every released
   config; this small config has 12 context channels (the `fusion` fixture's), so 12 here.
-* `backbone.height_net.` (BEVHeight): `HeightNet` (`lss_fpn.py:161-203`): DepthHeightNet's
+* `backbone.height_net.` (BEVHeight): `HeightNet` (`lss_fpn.py:161-250`): DepthHeightNet's
   context and height parts under the same names.
 * `head.trunk.`, `head.neck.`: mmdet `ResNet` / mmdet3d `SECONDFPN` built in
   `layers/heads/bev_height_head.py:75-79` (`del self.trunk.maxpool`).

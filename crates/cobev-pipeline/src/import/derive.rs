@@ -52,13 +52,20 @@ impl Mapped {
         format!("{}{k}", self.prefix)
     }
 
+    /// The shape of a weight the config is read from: present and not a scalar (its first
+    /// dimension is always one of the numbers looked for).
     fn dims(&self, name: &str, source: Source, what: &str) -> Result<&[usize]> {
-        self.weights.get(name).map(|t| t.dims()).ok_or_else(|| {
-            PipelineError::invalid(format!(
+        match self.weights.get(name).map(|t| t.dims()) {
+            Some(d) if !d.is_empty() => Ok(d),
+            Some(_) => Err(PipelineError::invalid(format!(
+                "`{}` is a scalar: a weight tensor was expected (it tells {what})",
+                self.official_name(name, source)
+            ))),
+            None => Err(PipelineError::invalid(format!(
                 "`{}` is missing: it tells {what}",
                 self.official_name(name, source)
-            ))
-        })
+            ))),
+        }
     }
 
     fn has_prefix(&self, prefix: &str) -> bool {

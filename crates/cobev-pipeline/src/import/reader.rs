@@ -193,24 +193,193 @@ fn check_byteorder(zip: &mut Zip, archive: &str, path: &Path) -> Result<()> {
 }
 
 fn unpickle(zip: &mut Zip, pkl: &str, path: &Path) -> Result<Object> {
-    let entry = zip
+    let mut entry = zip
         .by_name(pkl)
         .map_err(|e| err(path, format!("cannot open `{pkl}`: {e}")))?;
-    let mut reader = std::io::BufReader::new(entry);
+    let mut bytes = Vec::new();
+    (&mut entry)
+        .take(MAX_PICKLE_BYTES + 1)
+        .read_to_end(&mut bytes)
+        .map_err(|e| err(path, format!("cannot read `{pkl}`: {e}")))?;
+    if bytes.len() as u64 > MAX_PICKLE_BYTES {
+        return Err(err(
+            path,
+            format!("`{pkl}` is larger than {MAX_PICKLE_BYTES} bytes: not a checkpoint's pickle"),
+        ));
+    }
+    let bad = |msg: String| {
+        err(
+            path,
+            format!(
+                "cannot unpickle `{pkl}`: {msg} (torch.save writes pickle protocol 2 unless \
+                 told otherwise; that is what this reader knows)"
+            ),
+        )
+    };
+    check_pickle(&bytes).map_err(bad)?;
     let mut stack = Stack::empty();
     stack
-        .read_loop(&mut reader)
+        .read_loop(&mut std::io::Cursor::new(bytes))
         .and_then(|_| stack.finalize())
-        .map_err(|e| {
-            err(
-                path,
-                format!(
-                    "cannot unpickle `{pkl}`: {} (torch.save writes pickle protocol 2 unless \
-                     told otherwise; that is what this reader knows)",
-                    first_line(&e)
-                ),
-            )
-        })
+        .map_err(|e| bad(first_line(&e)))
+}
+
+/// 1 GiB: a checkpoint's pickle holds names and small values (the tensors are separate
+/// entries); a 500 MB checkpoint's is a few MB.
+const MAX_PICKLE_BYTES: u64 = 1 << 30;
+/// Nesting deeper than this is no state_dict (theirs is a handful of levels).
+const MAX_PICKLE_DEPTH: u32 = 512;
+/// Objects the unpickled tree may hold, memo copies counted.
+const MAX_PICKLE_NODES: u64 = 50_000_000;
+
+/// Walks the op-codes of a pickle before candle's machine runs it, simulating only the depth
+/// and the size of each stack value, and refuses what that machine would not survive: a LONG1
+/// of more than 8 bytes (its decoder overflows a shift), nesting deep enough to overflow the
+/// native stack when the tree is dropped, and memo copies (`BINGET` clones the object) that
+/// multiply the tree past any memory. Op-codes and argument sizes are those of
+/// `candle_core::pickle::OpCode` (pickle protocol 2).
+fn check_pickle(b: &[u8]) -> std::result::Result<(), String> {
+    const MARK: (u32, u64) = (u32::MAX, 0);
+    let mut stack: Vec<(u32, u64)> = Vec::new();
+    let mut memo: HashMap<u32, (u32, u64)> = HashMap::new();
+    let mut i = 0usize;
+    let take = |i: &mut usize, n: usize| -> std::result::Result<&[u8], String> {
+        let s = b
+            .get(*i..*i + n)
+            .ok_or_else(|| format!("truncated at byte {}", *i))?;
+        *i += n;
+        Ok(s)
+    };
+    let le = |s: &[u8]| s.iter().rev().fold(0u64, |a, &x| (a << 8) | x as u64);
+    let pop = |stack: &mut Vec<(u32, u64)>, at: usize| {
+        stack
+            .pop()
+            .filter(|v| *v != MARK)
+            .ok_or_else(|| format!("stack underflow at byte {at}"))
+    };
+    let to_mark = |stack: &mut Vec<(u32, u64)>, at: usize| {
+        let m = stack
+            .iter()
+            .rposition(|v| *v == MARK)
+            .ok_or_else(|| format!("no mark at byte {at}"))?;
+        let items = stack.split_off(m + 1);
+        stack.pop();
+        Ok::<_, String>(items)
+    };
+    // A value built from `parts`: one level deeper, the sizes summed.
+    let join = |parts: &[(u32, u64)]| -> std::result::Result<(u32, u64), String> {
+        let depth = parts.iter().map(|p| p.0).max().unwrap_or(0) + 1;
+        let size = parts.iter().fold(1u64, |a, p| a.saturating_add(p.1));
+        if depth > MAX_PICKLE_DEPTH {
+            return Err(format!(
+                "objects nested deeper than {MAX_PICKLE_DEPTH} levels"
+            ));
+        }
+        if size > MAX_PICKLE_NODES {
+            return Err(format!(
+                "more than {MAX_PICKLE_NODES} objects (memo copies counted)"
+            ));
+        }
+        Ok((depth, size))
+    };
+    loop {
+        let at = i;
+        let op = *take(&mut i, 1)?.first().expect("one byte");
+        match op {
+            0x80 => {
+                take(&mut i, 1)?;
+            }
+            b'c' => {
+                for _ in 0..2 {
+                    let n = b[i..]
+                        .iter()
+                        .position(|&c| c == b'\n')
+                        .ok_or_else(|| format!("unterminated GLOBAL at byte {at}"))?;
+                    i += n + 1;
+                }
+                stack.push((1, 1));
+            }
+            // `d` (DICT) is read as an empty dict by candle's machine, as here.
+            b'K' | b'M' | b'J' | b'G' | b'X' | b'N' | 0x88 | 0x89 | b')' | b'}' | b'd' | b']'
+            | 0x8a => {
+                match op {
+                    b'K' => drop(take(&mut i, 1)?),
+                    b'M' => drop(take(&mut i, 2)?),
+                    b'J' => drop(take(&mut i, 4)?),
+                    b'G' => drop(take(&mut i, 8)?),
+                    b'X' => {
+                        let n = le(take(&mut i, 4)?) as usize;
+                        take(&mut i, n)?;
+                    }
+                    0x8a => {
+                        let n = take(&mut i, 1)?[0] as usize;
+                        if n > 8 {
+                            return Err(format!(
+                                "an integer of {n} bytes at byte {at} (at most 8 are read)"
+                            ));
+                        }
+                        take(&mut i, n)?;
+                    }
+                    _ => {}
+                }
+                stack.push((1, 1));
+            }
+            b'(' => stack.push(MARK),
+            b'q' | b'r' => {
+                let id = le(take(&mut i, if op == b'q' { 1 } else { 4 })?) as u32;
+                let top = *stack
+                    .last()
+                    .filter(|v| **v != MARK)
+                    .ok_or_else(|| format!("nothing to memoize at byte {at}"))?;
+                memo.insert(id, top);
+            }
+            b'h' | b'j' => {
+                let id = le(take(&mut i, if op == b'h' { 1 } else { 4 })?) as u32;
+                let v = *memo
+                    .get(&id)
+                    .ok_or_else(|| format!("memo {id} unset at byte {at}"))?;
+                // The machine clones the object: its size counts again.
+                let total = stack.iter().fold(v.1, |a, s| a.saturating_add(s.1));
+                if total > MAX_PICKLE_NODES {
+                    return Err(format!(
+                        "more than {MAX_PICKLE_NODES} objects (memo copies counted)"
+                    ));
+                }
+                stack.push(v);
+            }
+            b't' => {
+                let items = to_mark(&mut stack, at)?;
+                stack.push(join(&items)?);
+            }
+            0x85..=0x87 => {
+                let n = (op - 0x84) as usize;
+                let mut parts = Vec::with_capacity(n);
+                for _ in 0..n {
+                    parts.push(pop(&mut stack, at)?);
+                }
+                stack.push(join(&parts)?);
+            }
+            b'Q' => {
+                let v = pop(&mut stack, at)?;
+                stack.push(join(&[v])?);
+            }
+            b'R' | b'b' | 0x81 => {
+                let (a, c) = (pop(&mut stack, at)?, pop(&mut stack, at)?);
+                stack.push(join(&[a, c])?);
+            }
+            b'a' | b's' | b'e' | b'u' => {
+                let mut parts = match op {
+                    b'a' => vec![pop(&mut stack, at)?],
+                    b's' => vec![pop(&mut stack, at)?, pop(&mut stack, at)?],
+                    _ => to_mark(&mut stack, at)?,
+                };
+                parts.push(pop(&mut stack, at)?);
+                stack.push(join(&parts)?);
+            }
+            b'.' => return Ok(()),
+            other => return Err(format!("unknown op-code {other} at byte {at}")),
+        }
+    }
 }
 
 /// Reads the storages of `infos` (each once) and gathers every tensor from its storage.
@@ -268,6 +437,11 @@ fn gather(storage: &[u8], info: &TensorInfo) -> std::result::Result<Tensor, Stri
         return Err(format!(
             "its storage holds {have} elements, the pickle says {}: the file is truncated",
             info.storage_size
+        ));
+    }
+    if dims.len() != strides.len() {
+        return Err(format!(
+            "shape {dims:?} with strides {strides:?}: not the same number of dimensions"
         ));
     }
     let n = dims
@@ -331,11 +505,17 @@ fn well_formed(o: &Object) -> bool {
         }
     }
     // `_rebuild_tensor_v2(storage, offset, size, stride, ...)`, storage = persistent id
-    // ('storage', class, key, location, numel).
+    // ('storage', class, key, location, numel). candle multiplies the offset by the element
+    // size unchecked, so it must be a sane element count too.
     fn tensor_args(args: &Object) -> bool {
         match args {
             Object::Tuple(a) => {
                 a.len() >= 4
+                    && match &a[1] {
+                        Object::Int(v) => *v >= 0,
+                        Object::Long(v) => (0..=1i64 << 40).contains(v),
+                        _ => true,
+                    }
                     && match &a[0] {
                         Object::PersistentLoad(id) => match id.as_ref() {
                             Object::Tuple(s) => s.len() >= 5,
