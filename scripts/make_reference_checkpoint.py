@@ -18,6 +18,8 @@ PyTorch-Lightning 1.5 write them):
   `CFSFusion`) of the same config, filler values.
 * `bevheight.ckpt`: BEVHeight (`models/bev_height.py`: `LSSFPN` with `height_net` and one
   `frustum` buffer), filler values.
+* `cobev_state_dict.pth`: `cobev_cfs.ckpt`'s weights as `torch.save(model.state_dict())`
+  writes them (no `model.` prefix, no hyper-parameters).
 * `broken.ckpt`: `cobev_cfs.ckpt` with one key removed and one tensor of the wrong shape.
 * `resnet18.pth`: the state_dict of `torchvision.models.resnet18()` (the real module, so the
   real key set), stem (`conv1`, `bn1`) from the `resnet` fixture, filler elsewhere.
@@ -477,6 +479,12 @@ def main():
     fill = Filler(2)
     cfs = cobev_state_dict(fx, 'cfs_fusion', fill, real=False)
     save(lightning_checkpoint(cfs, hp_abl, fill), p('cobev_cfs.ckpt'))
+
+    # The same weights as `torch.save(model.state_dict())` writes them: no Lightning wrapper,
+    # no `model.` prefix, no hyper-parameters.
+    plain = collections.OrderedDict(cfs)
+    plain._metadata = metadata_for(plain.keys())
+    save(plain, p('cobev_state_dict.pth'))
 
     broken = dict(cfs)
     del broken['backbone.depth_height_net.depth_se.conv_reduce.bias']

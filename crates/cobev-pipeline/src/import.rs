@@ -50,6 +50,15 @@ const BEV_TRUNK_PREFIX: &str = "head.trunk.";
 const BEV_NECK_PREFIX: &str = "head.neck.";
 const HEAD_PREFIX: &str = "head.";
 
+/// The top-level entries of a Lightning checkpoint kept in the imported checkpoint's record.
+const RECORDED: [&str; 5] = [
+    "epoch",
+    "global_step",
+    "pytorch-lightning_version",
+    "hparams_name",
+    "hyper_parameters",
+];
+
 /// Problems listed in an error (a wrong config can mismatch hundreds of keys).
 const MAX_LISTED: usize = 40;
 
@@ -149,7 +158,7 @@ pub fn import(input: &Path, opts: &ImportOptions, out: &Path) -> Result<ImportRe
         );
     }
     let (source, prefix) = detect(&file)?;
-    let (mapped, mut skipped, unplaced) = map_keys(&file, source, prefix);
+    let (mut mapped, mut skipped, unplaced) = map_keys(&file, source, prefix);
     let mut warnings = Vec::new();
     let hparams = file.extra.get("hyper_parameters");
     let hp = Hparams::new(hparams);
@@ -248,12 +257,25 @@ pub fn import(input: &Path, opts: &ImportOptions, out: &Path) -> Result<ImportRe
         ));
     }
 
-    // The weights in f32, then the rest from the seed (torchvision), as one VarMap.
-    let mut weights = HashMap::new();
-    for (name, t) in &mapped.weights {
-        weights.insert(name.clone(), t.to_dtype(DType::F32)?);
-    }
-    checkpoint::check_finite(&weights, input)?;
+    // The weights in f32, moved into one VarMap: each file tensor is dropped once copied into
+    // its variable, so the peak stays near one copy of the model. The rest of the detector is
+    // initialised from the seed (torchvision).
+    let kept = file
+        .extra
+        .iter()
+        .filter(|(k, _)| RECORDED.contains(&k.as_str()))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect::<serde_json::Map<_, _>>();
+    drop(file);
+    let weights = std::mem::take(&mut mapped.weights);
+    checkpoint::check_finite(
+        &weights
+            .iter()
+            .map(|(k, t)| (k.clone(), t.clone()))
+            .collect::<HashMap<_, _>>(),
+        input,
+    )?;
+    let imported = weights.len();
     let vm = VarMap::new();
     let mut initialised = 0;
     if only_backbone {
@@ -266,14 +288,14 @@ pub fn import(input: &Path, opts: &ImportOptions, out: &Path) -> Result<ImportRe
         let data = vm.data().lock().unwrap_or_else(|p| p.into_inner());
         for (name, var) in data.iter() {
             match weights.get(name) {
-                Some(t) => var.set(t)?,
+                Some(t) => var.set(&t.to_dtype(DType::F32)?)?,
                 None => initialised += 1,
             }
         }
     } else {
         let mut data = vm.data().lock().unwrap_or_else(|p| p.into_inner());
-        for (name, t) in &weights {
-            data.insert(name.clone(), Var::from_tensor(t)?);
+        for (name, t) in weights {
+            data.insert(name, Var::from_tensor(&t.to_dtype(DType::F32)?)?);
         }
     }
     skipped.sort();
@@ -285,10 +307,7 @@ pub fn import(input: &Path, opts: &ImportOptions, out: &Path) -> Result<ImportRe
             "source": source,
             "config": if derived { "derived from the checkpoint" } else { "given" },
             "skipped": skipped.len(),
-            "checkpoint": file.extra.iter()
-                .filter(|(k, _)| ["epoch", "global_step", "pytorch-lightning_version", "hparams_name", "hyper_parameters"].contains(&k.as_str()))
-                .map(|(k, v)| (k.clone(), v.clone()))
-                .collect::<serde_json::Map<_, _>>(),
+            "checkpoint": kept,
         }
     });
     let state = CheckpointState {
@@ -308,7 +327,7 @@ pub fn import(input: &Path, opts: &ImportOptions, out: &Path) -> Result<ImportRe
         source,
         config: cfg,
         derived,
-        imported: weights.len(),
+        imported,
         initialised,
         skipped,
         warnings,

@@ -240,6 +240,28 @@ fn cfs_and_bevheight_layouts_select_their_modules() {
 }
 
 #[test]
+fn a_bare_state_dict_gives_the_same_config_from_its_shapes_and_buffers_alone() {
+    // The CFS weights without the Lightning wrapper: no `model.` prefix, no hyper-parameters,
+    // so every number comes from the buffers (read back to the config's decimals) and the
+    // shapes, and the class names and NMS radii are the reference's.
+    let dir = tempfile::tempdir().unwrap();
+    let with_hp = import_to(dir.path(), "cobev_cfs.ckpt", None).config;
+    let dir = tempfile::tempdir().unwrap();
+    let r = import_to(dir.path(), "cobev_state_dict.pth", None);
+    assert_eq!(r.source, Source::CoBev);
+    let mut bare = r.config.clone();
+    bare.name = with_hp.name.clone();
+    assert_eq!(
+        serde_json::to_value(&bare).unwrap(),
+        serde_json::to_value(&with_hp).unwrap()
+    );
+    assert_eq!(r.config.grid.y_bound, [-25.6, 25.6, 1.6]);
+    assert_eq!(r.config.frustum.height.max, 3.0);
+    let w = r.warnings.join("\n");
+    assert!(w.contains("class names not recorded"), "{w}");
+}
+
+#[test]
 fn a_given_config_is_checked_and_its_convention_differences_reported() {
     let dir = tempfile::tempdir().unwrap();
     let derived = import_to(dir.path(), "cobev_cfs.ckpt", None).config;

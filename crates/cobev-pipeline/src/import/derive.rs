@@ -215,14 +215,26 @@ impl<'a> Hparams<'a> {
     }
 }
 
-/// Rounds a value read from a float32 buffer to the decimals a config would write.
-fn tidy(v: f64) -> f64 {
-    let r = (v * 1e5).round() / 1e5;
-    if r == 0.0 {
-        0.0
-    } else {
-        r
-    }
+/// The value with the fewest decimals (0 to 6) near `v` for which `fits` holds (`v` itself
+/// when none does): a config's `0.8`, not the `0.800000011920929` a float32 buffer holds.
+fn shortest(v: f64, fits: impl Fn(f64) -> bool) -> f64 {
+    (0..=6)
+        .map(|p| {
+            let s = 10f64.powi(p);
+            // `+ 0.0` turns a rounded −0 into 0.
+            (v * s).round() / s + 0.0
+        })
+        .find(|&r| fits(r))
+        .unwrap_or(v)
+}
+
+/// Within float32 rounding of a buffer value (relative, or absolute below 1).
+fn close(a: f64, b: f64) -> bool {
+    (a - b).abs() <= 2e-6 * b.abs().max(1.0)
+}
+
+fn all_close(a: &[f64], b: &[f64]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| close(*x, *y))
 }
 
 fn f64s(t: &Tensor) -> Result<Vec<f64>> {
@@ -293,12 +305,15 @@ fn depth_bins(f: &FrustumBuffer) -> Result<DepthBins> {
             f.name
         )));
     }
-    let (min, step) = (tidy(f.bins[0]), tidy(f.bins[1] - f.bins[0]));
-    Ok(DepthBins {
-        min,
-        max: tidy(min + step * f.bins.len() as f64),
-        step,
-    })
+    let n = f.bins.len();
+    let min = shortest(f.bins[0], |m| close(m, f.bins[0]));
+    let bins = |step: f64, max: f64| DepthBins { min, max, step };
+    let step = shortest(f.bins[1] - f.bins[0], |s| {
+        let d = bins(s, min + s * n as f64);
+        s > 0.0 && d.count() == n && all_close(&d.values(Convention::Reference), &f.bins)
+    });
+    let max = shortest(min + step * n as f64, |mx| bins(step, mx).count() == n);
+    Ok(bins(step, max))
 }
 
 /// The official DID partition h_j = min + (j/N)^1.5·(max − min), j = 0..N−1, read back.
@@ -311,14 +326,18 @@ fn height_bins(f: &FrustumBuffer) -> Result<HeightBins> {
         )));
     }
     let alpha = 1.5;
-    let min = tidy(f.bins[0]);
-    let max = tidy(min + (f.bins[1] - f.bins[0]) * (n as f64).powf(alpha));
-    Ok(HeightBins {
+    let min = shortest(f.bins[0], |m| close(m, f.bins[0]));
+    let bins = |max: f64| HeightBins {
         min,
         max,
         count: n,
         alpha,
-    })
+    };
+    let estimate = min + (f.bins[1] - f.bins[0]) * (n as f64).powf(alpha);
+    let max = shortest(estimate, |mx| {
+        all_close(&bins(mx).values(Convention::Reference), &f.bins)
+    });
+    Ok(bins(max))
 }
 
 /// The largest |a − b| over two value lists (∞ when their lengths differ).
@@ -483,8 +502,9 @@ fn voxel_buffers(m: &Mapped) -> Result<([f64; 3], [f64; 3], [usize; 3])> {
                 num[i], size[i]
             )));
         }
-        out.0[i] = tidy(coord[i] - size[i] / 2.0);
-        out.1[i] = tidy(size[i]);
+        let lower = coord[i] - size[i] / 2.0;
+        out.0[i] = shortest(lower, |v| close(v, lower));
+        out.1[i] = shortest(size[i], |v| close(v, size[i]));
         out.2[i] = num[i] as usize;
     }
     Ok(out)
@@ -591,7 +611,17 @@ pub fn derive_config(
     }
     // The BEV grid from the voxel buffers (the z range is one cell per pillar for BEVHeight).
     let (lower, size, num) = voxel_buffers(m)?;
-    let bound = |i: usize| [lower[i], tidy(lower[i] + size[i] * num[i] as f64), size[i]];
+    let bound = |i: usize| {
+        let b = |upper: f64| [lower[i], upper, size[i]];
+        let upper = shortest(lower[i] + size[i] * num[i] as f64, |u| {
+            let g = cobev_model::config::GridConfig {
+                x_bound: b(u),
+                ..cobev_model::config::GridConfig::default()
+            };
+            g.validate().is_ok() && g.size()[0] == num[i]
+        });
+        b(upper)
+    };
     cfg.grid.x_bound = bound(0);
     cfg.grid.y_bound = bound(1);
     cfg.grid.z_bound = bound(2);
