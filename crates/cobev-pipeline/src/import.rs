@@ -8,6 +8,8 @@
 //!   `models/cobev_ablations.py`) or BEVHeight (`models/bev_height.py`) code: the weights are
 //!   the `state_dict` entry, every key prefixed `model.`. The model config is derived from the
 //!   checkpoint ([`derive`]) or given (`--config`) and checked against it;
+//! * the same models' own state_dict (`torch.save(model.state_dict())`: no `model.` prefix, no
+//!   hyper-parameters);
 //! * a torchvision ResNet `.pth` (a plain state_dict): the image backbone of a given config,
 //!   the rest of the detector initialised from the seed.
 //!
@@ -82,15 +84,17 @@ pub const OUTPUT: crate::outdir::Owned<'static> = crate::outdir::Owned {
 
 /// Which code wrote the weights.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
 pub enum Source {
     /// CoBEV's `LSSFPNHD3D` / `LSSFPNHD3DAblations` + `BEVHeightHead`: `backbone.depth_height_net`
     /// and a fuser under `backbone.depth_height_feature_fuse`.
+    #[serde(rename = "cobev")]
     CoBev,
     /// BEVHeight's `LSSFPN` + `BEVHeightHead`: `backbone.height_net`, no fuser
     /// (`lifting.mode = height_only`).
+    #[serde(rename = "bevheight")]
     BevHeight,
     /// A torchvision ResNet (`conv1.weight`, `layer1.0.conv1.weight`, …, `fc.*`).
+    #[serde(rename = "torchvision_resnet")]
     TorchvisionResNet,
 }
 

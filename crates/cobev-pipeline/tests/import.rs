@@ -146,7 +146,7 @@ fn visfuser_checkpoint_imports_and_its_modules_match_the_reference() {
     let (_vm, det, state) = cobev_pipeline::model::from_checkpoint(&r.checkpoint, c).unwrap();
     assert!(state.optimizer.is_none());
     let rec = &state.train_config["imported_from"];
-    assert_eq!(rec["source"], "co_bev");
+    assert_eq!(rec["source"], "cobev");
     assert_eq!(rec["checkpoint"]["epoch"], 24);
     assert_eq!(rec["checkpoint"]["pytorch-lightning_version"], "1.5.10");
     assert_eq!(
