@@ -6,6 +6,7 @@ pub mod demo;
 pub mod device_check;
 pub mod eval;
 pub mod export;
+pub mod import;
 pub mod infer;
 pub mod inspect;
 pub mod learning_curve;
