@@ -1,5 +1,6 @@
 //! How long a fuzz target runs, shared by `fuzz_parsers.rs` and cobev-pipeline's
-//! `fuzz_configs.rs` (included there by path). `FUZZ_CASES=N` runs N cases per target;
+//! `fuzz_configs.rs` and `fuzz_torch_files.rs` (included there by path), and the seeded
+//! generator those two draw their mutations from. `FUZZ_CASES=N` runs N cases per target;
 //! `FUZZ_SECONDS=S` runs each target for S seconds of wall time instead (the long campaigns
 //! recorded in docs/testing.md). Each target prints one line: its name, cases and seconds.
 
@@ -56,5 +57,23 @@ impl Budget {
             self.done,
             self.start.elapsed().as_secs_f64()
         );
+    }
+}
+
+/// splitmix64: the mutation generator of the pipeline's fuzz targets.
+#[allow(dead_code)] // fuzz_parsers.rs draws through proptest
+pub struct Rng(pub u64);
+
+#[allow(dead_code, clippy::should_implement_trait)]
+impl Rng {
+    pub fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.next() % n.max(1) as u64) as usize
     }
 }
