@@ -54,18 +54,7 @@ fn bench_rejects_bad_arguments() {
 #[test]
 fn train_step_bench_times_each_part_of_the_step() {
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("data");
-    synth_small(&data, &[]);
-    let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/tiny.json");
-    let cfg = serde_json::json!({
-        "model": model,
-        "data": {"train": {"format": "dair", "root": data, "split": "train",
-                           "split_file": data.join("single-infrastructure-split-data.json")}},
-        "train": {"epochs": 1, "batch_size": 2, "lr": 0.002},
-        "eval": {"protocol": "dair-v2x-i"}
-    });
-    let config = dir.path().join("train.json");
-    std::fs::write(&config, cfg.to_string()).unwrap();
+    let config = tiny_train_config(dir.path());
     let out = dir.path().join("step.json");
     let stdout = ok(&[
         "bench",
@@ -98,6 +87,7 @@ fn train_step_bench_times_each_part_of_the_step() {
         "the loss on one repeated batch should fall: {steps:?}"
     );
     assert!(r["peak_rss_bytes"].as_u64().unwrap() > 0);
+    let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/tiny.json");
     let info = ok(&["model-info", "--config", s(&model)]);
     let total = info.lines().find(|l| l.starts_with("total")).unwrap();
     assert!(

@@ -10,18 +10,7 @@ use common::*;
 #[test]
 fn device_check_on_the_cpu_runs_every_op_and_a_training_step_through_the_generic_paths() {
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("data");
-    synth_small(&data, &[]);
-    let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/tiny.json");
-    let cfg = serde_json::json!({
-        "model": model,
-        "data": {"train": {"format": "dair", "root": data, "split": "train",
-                           "split_file": data.join("single-infrastructure-split-data.json")}},
-        "train": {"epochs": 1, "batch_size": 2, "lr": 0.002},
-        "eval": {"protocol": "dair-v2x-i"}
-    });
-    let config = dir.path().join("train.json");
-    std::fs::write(&config, cfg.to_string()).unwrap();
+    let config = tiny_train_config(dir.path());
     let out = dir.path().join("check.json");
     let stdout = ok(&[
         "device-check",

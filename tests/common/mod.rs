@@ -68,3 +68,21 @@ pub fn synth_small(data: &Path, extra: &[&str]) {
     ]);
     ok(&args);
 }
+
+/// The small synthetic set (`synth_small`) under `dir/data` and a training config of the tiny
+/// model on its training split (batch 2), written to `dir/train.json`.
+pub fn tiny_train_config(dir: &Path) -> PathBuf {
+    let data = dir.join("data");
+    synth_small(&data, &[]);
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/tiny.json");
+    let cfg = serde_json::json!({
+        "model": model,
+        "data": {"train": {"format": "dair", "root": data, "split": "train",
+                           "split_file": data.join("single-infrastructure-split-data.json")}},
+        "train": {"epochs": 1, "batch_size": 2, "lr": 0.002},
+        "eval": {"protocol": "dair-v2x-i"}
+    });
+    let config = dir.join("train.json");
+    std::fs::write(&config, cfg.to_string()).unwrap();
+    config
+}
