@@ -27,7 +27,7 @@
 //! The op is a `CustomOp2` on `(prob, ctx)`; its backward calls a second, gradient-free
 //! `CustomOp3` kernel. f32 and f64 are supported (f64 for the gradient checks). CPU only.
 
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use candle_core::{
     bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType,
@@ -58,6 +58,10 @@ pub struct PoolingPlan {
     point: Vec<u32>,
     /// Row `view * pixels + pixel` of the channels-last context for each kept point.
     ctx_row: Vec<u32>,
+    /// `point`, `ctx_row` and each kept point's voxel as index tensors of the device the
+    /// generic path ran on, made on its first use there: plans are cached per camera set, so a
+    /// fixed camera uploads them once instead of every forward.
+    device_ids: OnceLock<(candle_core::DeviceLocation, [Tensor; 3])>,
 }
 
 impl PoolingPlan {
@@ -122,6 +126,7 @@ impl PoolingPlan {
             offsets,
             point,
             ctx_row,
+            device_ids: OnceLock::new(),
         })
     }
 
@@ -149,6 +154,30 @@ impl PoolingPlan {
     pub fn voxel_counts(&self) -> Vec<u32> {
         self.offsets.windows(2).map(|w| w[1] - w[0]).collect()
     }
+    /// The kept points' `(view, bin, pixel)` ids, context rows and voxels as u32 tensors on
+    /// `dev` (sample-local), cached for the first device asked.
+    fn ids_on(&self, dev: &candle_core::Device) -> Result<[Tensor; 3]> {
+        if let Some((loc, ids)) = self.device_ids.get() {
+            if *loc == dev.location() {
+                return Ok(ids.clone());
+            }
+        }
+        let vox: Vec<u32> = self
+            .offsets
+            .windows(2)
+            .enumerate()
+            .flat_map(|(v, w)| std::iter::repeat_n(v as u32, (w[1] - w[0]) as usize))
+            .collect();
+        let n = self.kept();
+        let ids = [
+            Tensor::from_slice(&self.point, n, dev)?,
+            Tensor::from_slice(&self.ctx_row, n, dev)?,
+            Tensor::from_vec(vox, n, dev)?,
+        ];
+        let _ = self.device_ids.set((dev.location(), ids.clone()));
+        Ok(ids)
+    }
+
     /// Bytes held by the plan (index arrays included).
     pub fn memory_bytes(&self) -> usize {
         4 * (self.index.iter().map(Vec::len).sum::<usize>()
@@ -194,25 +223,21 @@ pub fn voxel_pooling_generic(
     plans: &[Arc<PoolingPlan>],
 ) -> Result<Tensor> {
     let s = check_inputs(prob, ctx, plans)?;
-    let kept: usize = plans.iter().map(|p| p.kept()).sum();
-    let (mut point, mut row, mut vox) = (
-        Vec::with_capacity(kept),
-        Vec::with_capacity(kept),
-        Vec::with_capacity(kept),
-    );
+    let dev = prob.device();
+    // Sample b's points sit after those of the samples before it.
+    let mut parts: [Vec<Tensor>; 3] = Default::default();
     for (b, plan) in plans.iter().enumerate() {
-        let (p0, r0, v0) = (b * s.v * s.bins * s.p, b * s.v * s.p, b * s.voxels);
-        for (voxel, w) in plan.offsets.windows(2).enumerate() {
-            for i in w[0] as usize..w[1] as usize {
-                point.push((p0 + plan.point[i] as usize) as u32);
-                row.push((r0 + plan.ctx_row[i] as usize) as u32);
-                vox.push((v0 + voxel) as u32);
-            }
+        let offsets = [b * s.v * s.bins * s.p, b * s.v * s.p, b * s.voxels];
+        for ((ids, part), off) in plan.ids_on(dev)?.iter().zip(&mut parts).zip(offsets) {
+            part.push(if off == 0 {
+                ids.clone()
+            } else {
+                ids.broadcast_add(&Tensor::new(off as u32, dev)?)?
+            });
         }
     }
-    let dev = prob.device();
-    let ids = |v: Vec<u32>| Tensor::from_vec(v, kept, dev);
-    let (point, row, vox) = (ids(point)?, ids(row)?, ids(vox)?);
+    let [point, row, vox] = parts.map(|p| Tensor::cat(&p, 0));
+    let (point, row, vox) = (point?, row?, vox?);
     let prob_k = prob.flatten_all()?.index_select(&point, 0)?;
     let ctx_rows = ctx
         .reshape((s.b, s.v, s.c, s.p))?
