@@ -8,10 +8,9 @@
 //! missing key, a wrong shape, a wrong config, a wrong geometry and files that are no
 //! checkpoints.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Tensor};
 use cobev_data::fixtures::fixture_path;
 use cobev_model::config::{
     BoxConvention, CfsVariant, Convention, DetectorConfig, FusionMethod, LiftingMode,
@@ -20,41 +19,15 @@ use cobev_pipeline::checkpoint;
 use cobev_pipeline::import::reader::TorchFile;
 use cobev_pipeline::import::{import, ImportOptions, ImportReport, Source};
 
+// The model crate's fixture helpers (loading, lookup, the parity tests' relative error).
+#[path = "../../cobev-model/tests/common/mod.rs"]
+mod common;
+use common::{f64s, get, load as reference, max_rel_diff as rel_diff};
+
 const TOL: f64 = 1e-4;
 
 fn input(name: &str) -> PathBuf {
     fixture_path(format!("import/{name}"))
-}
-
-fn reference(rel: &str) -> HashMap<String, Tensor> {
-    let p = fixture_path(format!("reference/{rel}"));
-    candle_core::safetensors::load(&p, &Device::Cpu)
-        .unwrap_or_else(|e| panic!("reading {}: {e}", p.display()))
-}
-
-fn get<'a>(m: &'a HashMap<String, Tensor>, k: &str) -> &'a Tensor {
-    m.get(k)
-        .unwrap_or_else(|| panic!("fixture tensor {k} missing"))
-}
-
-fn f64s(t: &Tensor) -> Vec<f64> {
-    t.to_dtype(DType::F64)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap()
-}
-
-/// max |a − b| / max |b|, the parity tests' measure.
-fn rel_diff(a: &Tensor, b: &Tensor) -> f64 {
-    assert_eq!(a.dims(), b.dims(), "shapes");
-    let (a, b) = (f64s(a), f64s(b));
-    let scale = b.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-30);
-    a.iter()
-        .zip(&b)
-        .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()))
-        / scale
 }
 
 fn check(what: &str, ours: &Tensor, reference: &Tensor) {
