@@ -58,14 +58,24 @@ impl DeviceSpec {
     }
 }
 
+/// Each GPU is opened once per process: every `Device::new_cuda` is a new context whose
+/// tensors candle refuses to mix with another's, so switching devices (`device-check` goes
+/// CPU → GPU → CPU → GPU) must get the same one back.
 #[cfg(feature = "cuda")]
 fn open_cuda(n: usize) -> Result<Device> {
-    Device::new_cuda(n).map_err(|e| {
+    static OPENED: std::sync::Mutex<Vec<(usize, Device)>> = std::sync::Mutex::new(Vec::new());
+    let mut opened = OPENED.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some((_, d)) = opened.iter().find(|(i, _)| *i == n) {
+        return Ok(d.clone());
+    }
+    let dev = Device::new_cuda(n).map_err(|e| {
         PipelineError::invalid(format!(
             "--device cuda:{n}: no usable CUDA GPU {n} ({e}). Check `nvidia-smi`, the driver \
              (libcuda.so.1) and that the CUDA libraries are on LD_LIBRARY_PATH (docs/gpu.md)"
         ))
-    })
+    })?;
+    opened.push((n, dev.clone()));
+    Ok(dev)
 }
 
 #[cfg(not(feature = "cuda"))]
