@@ -67,6 +67,72 @@ fn setup() -> Setup {
     }
 }
 
+fn det(score: f64, hwl: [f64; 3], loc: [f64; 3]) -> cobev_data::kitti::KittiObject {
+    let row = format!(
+        "Car 0 0 0 0 0 10 10 {} {} {} {} {} {} 0.5 {score}",
+        hwl[0], hwl[1], hwl[2], loc[0], loc[1], loc[2]
+    );
+    cobev_data::kitti::parse_labels(&row, Path::new("test.txt"))
+        .unwrap()
+        .remove(0)
+}
+
+#[test]
+fn pairing_follows_the_centres_not_a_sort_order() {
+    // Two detections of equal rounded score whose sizes differ by 1e-4 the other way round in
+    // the second list: sorting by (score, h, w, l) pairs each with the other object.
+    let a = [
+        det(0.9636, [1.5, 1.8, 4.2001], [5.0, 1.5, 40.0]),
+        det(0.9636, [1.5, 1.8, 4.2000], [-6.0, 1.5, 25.0]),
+    ];
+    let b = [
+        det(0.9636, [1.5, 1.8, 4.2000], [5.0, 1.5, 40.0002]),
+        det(0.9636, [1.5, 1.8, 4.2001], [-6.0, 1.5, 25.0]),
+    ];
+    let mut sa = a.to_vec();
+    let mut sb = b.to_vec();
+    let key = |o: &cobev_data::kitti::KittiObject| (o.l * 1e4).round() as i64;
+    sa.sort_by_key(key);
+    sb.sort_by_key(key);
+    assert!(
+        sa[0].location != sb[0].location,
+        "the sort order pairs the wrong objects"
+    );
+    assert_eq!(
+        pairing::pair_detections(&a, &b, 2e-3).unwrap(),
+        [(0, 0), (1, 1)]
+    );
+    assert_eq!(
+        pairing::pair_detections(&b, &a, 2e-3).unwrap(),
+        [(0, 0), (1, 1)]
+    );
+    // Listed in the other order, the same pairs.
+    let rev = [b[1].clone(), b[0].clone()];
+    assert_eq!(
+        pairing::pair_detections(&a, &rev, 2e-3).unwrap(),
+        [(0, 1), (1, 0)]
+    );
+    // A field beyond the tolerance, a centre too far, a missing detection: errors.
+    let mut far = b.to_vec();
+    far[1].location[0] += 0.01;
+    assert!(pairing::pair_detections(&a, &far, 2e-3)
+        .unwrap_err()
+        .contains("no partner"));
+    let mut big = b.to_vec();
+    big[0].h += 0.01;
+    assert!(pairing::pair_detections(&a, &big, 2e-3)
+        .unwrap_err()
+        .starts_with("h:"));
+    assert!(pairing::pair_detections(&a, &b[..1], 2e-3)
+        .unwrap_err()
+        .contains("2 detections against 1"));
+    // The heading wraps: π and −π are one yaw.
+    let (mut p, mut q) = (a.to_vec(), a.to_vec());
+    p[0].rotation_y = std::f64::consts::PI - 1e-4;
+    q[0].rotation_y = -std::f64::consts::PI + 1e-4;
+    assert!(pairing::pair_detections(&p, &q, 2e-3).is_ok());
+}
+
 #[test]
 fn train_kill_resume_eval_perturb_export_infer() {
     let t = setup();
@@ -250,19 +316,10 @@ fn train_kill_resume_eval_perturb_export_infer() {
     let theirs = cobev_data::kitti::read_labels(ev.join(format!("pred/{first}.txt"))).unwrap();
     assert!(!theirs.is_empty());
     assert_eq!(mine.len(), theirs.len());
-    let key = |o: &cobev_data::kitti::KittiObject| -> Vec<f64> {
-        let mut v = vec![o.score.unwrap(), o.h, o.w, o.l, o.rotation_y];
-        v.extend(o.location);
-        v
-    };
-    let mut a: Vec<Vec<f64>> = mine.iter().map(key).collect();
-    let mut b: Vec<Vec<f64>> = theirs.iter().map(key).collect();
-    a.sort_by(|x, y| x.partial_cmp(y).unwrap());
-    b.sort_by(|x, y| x.partial_cmp(y).unwrap());
-    for (x, y) in a.iter().zip(&b) {
-        for (u, v) in x.iter().zip(y) {
-            assert!((u - v).abs() <= 2e-3, "bundle {x:?} vs checkpoint {y:?}");
-        }
+    // Paired by centre, not by sorting: equal rounded scores would order by size, and a 1e-4
+    // difference between the two paths would then swap two different objects.
+    if let Err(e) = pairing::pair_detections(&mine, &theirs, 2e-3) {
+        panic!("bundle against checkpoint on {first}: {e}");
     }
 }
 
