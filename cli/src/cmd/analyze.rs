@@ -2,18 +2,34 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use cobev_eval::binned::{analyze, ApSelect, BinBy, BinSpec, DistanceMeasure};
+use cobev_eval::error_analysis::ErrorSpec;
 use cobev_eval::{ApMetric, Metric};
 
 use super::eval::{write_json, InputArgs};
 
-/// AP by object distance or camera height, on prediction/GT folders (JSON table + PNG plot).
+/// AP by object distance or camera height, on prediction/GT folders (JSON table + PNG plot);
+/// with --errors, the AP each kind of error costs, by range.
 #[derive(clap::Args)]
 pub struct Args {
     #[command(flatten)]
     pub device: super::DeviceArg,
     /// What to bin by: `range` (object distance) or `height` (camera height per frame).
+    #[arg(long, required_unless_present = "errors")]
+    pub by: Option<String>,
+    /// Error analysis instead of plain binning: predictions are matched to the GT, then the
+    /// matched ones get the GT's range, direction, centre, size or heading in turn (or the
+    /// unmatched ones are removed), and the AP each substitution gains is the AP that error
+    /// costs, overall and per range bin (docs/evaluation.md). Writes errors.json, errors.txt
+    /// and errors-<class>.png under --out.
     #[arg(long)]
-    pub by: String,
+    pub errors: bool,
+    /// --errors: a prediction matches a GT of its class within max(M + half the GT's larger
+    /// footprint side, F × the GT's range) metres, M set here.
+    #[arg(long, default_value_t = 1.0)]
+    pub match_radius: f64,
+    /// --errors: F of --match-radius.
+    #[arg(long, default_value_t = 0.15)]
+    pub match_fraction: f64,
     #[command(flatten)]
     pub input: InputArgs,
     /// Bin width in metres [default: 10 for range, 0.1 for height]; bins are centred on
@@ -70,17 +86,75 @@ pub struct Args {
     /// Only the first N frames of the split (checkpoint mode).
     #[arg(long)]
     pub limit: Option<usize>,
-    /// Output folder of checkpoint mode: <by>.json, <by>.txt, <by>.png.
+    /// Output folder of checkpoint mode (<by>.json, <by>.txt, <by>.png) and of --errors.
     #[arg(long, default_value = "runs/analyze")]
     pub out: PathBuf,
 }
 
 fn bin_by(a: &Args) -> anyhow::Result<BinBy> {
-    Ok(match a.by.as_str() {
-        "range" => BinBy::Range,
-        "height" => BinBy::Height,
-        other => bail!("--by {other}: expected range or height"),
+    Ok(match a.by.as_deref() {
+        Some("range") => BinBy::Range,
+        Some("height") if a.errors => bail!("--errors bins by range: leave out --by height"),
+        Some("height") => BinBy::Height,
+        None if a.errors => BinBy::Range,
+        Some(other) => bail!("--by {other}: expected range or height"),
+        None => bail!("--by: expected range or height"),
     })
+}
+
+fn error_spec(a: &Args) -> anyhow::Result<ErrorSpec> {
+    let spec = ErrorSpec {
+        bins: bin_spec(a, BinBy::Range)?,
+        min_radius: a.match_radius,
+        radius_fraction: a.match_fraction,
+    };
+    spec.validate().map_err(|e| {
+        anyhow::anyhow!(
+            "{}",
+            e.to_string()
+                .replace("min_radius", "--match-radius")
+                .replace("radius_fraction", "--match-fraction")
+        )
+    })?;
+    Ok(spec)
+}
+
+fn run_errors(a: &Args) -> anyhow::Result<()> {
+    let spec = error_spec(a)?;
+    let (report, written) = if !a.checkpoint.is_empty() {
+        use cobev_pipeline::config::TrainConfig;
+        use cobev_pipeline::run::{analyze_errors_checkpoint, AnalysisInput};
+        if a.checkpoint.len() != 1 {
+            bail!("--errors analyses one --checkpoint at a time");
+        }
+        let cp = a
+            .train_config
+            .first()
+            .or(a.input.config.as_ref())
+            .context("--checkpoint needs its training config (--config)")?;
+        let inp = AnalysisInput {
+            label: String::new(),
+            checkpoint: a.checkpoint[0].clone(),
+            config: TrainConfig::from_file(cp)?,
+        };
+        let mut eval_cfg = cobev_pipeline::run::eval_config(&inp.config)?;
+        let sel = selection(a, &mut eval_cfg)?;
+        analyze_errors_checkpoint(&inp, &a.split, &spec, Some(&sel), a.limit, &a.out, true)?
+    } else {
+        let mut cfg = a.input.config()?;
+        let sel = selection(a, &mut cfg)?;
+        let (frames, warnings) = a.input.load(&cfg)?;
+        for w in &warnings {
+            eprintln!("warning: {w}");
+        }
+        let report = cobev_eval::error_analysis::error_analysis(&frames, &cfg, &spec, &sel)?;
+        let written = cobev_pipeline::analysis::write_error_analysis(&report, &a.out)?;
+        (report, written)
+    };
+    print!("{}", report.table());
+    let list: Vec<String> = written.iter().map(|p| p.display().to_string()).collect();
+    eprintln!("written: {}", list.join(", "));
+    Ok(())
 }
 
 /// The binning of the flags.
@@ -201,6 +275,9 @@ fn run_checkpoints(a: &Args, by: BinBy) -> anyhow::Result<()> {
 pub fn run(a: Args) -> anyhow::Result<()> {
     a.device.select()?;
     let by = bin_by(&a)?;
+    if a.errors {
+        return run_errors(&a);
+    }
     if !a.checkpoint.is_empty() {
         return run_checkpoints(&a, by);
     }

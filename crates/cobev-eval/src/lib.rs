@@ -4,7 +4,8 @@
 //!   DAIR-V2X-I and Rope3D benchmarks computes it (2D, BEV, 3D, AOS; R40 and R11; strict and
 //!   loose overlaps), with exact rotated IoU ([`iou`]).
 //! * [`rope3d`]: the official Rope3D similarity terms (ACS, AOS, AAS, AGD) and the Rope score.
-//! * [`binned`]: AP by object distance or camera height.
+//! * [`binned`]: AP by object distance or camera height; [`error_analysis`]: the AP each kind
+//!   of error costs (oracle substitution on matched predictions), by range.
 //! * [`labels`]: in-memory frames ([`FrameLabels`]) and the folder loader with the reference's
 //!   file-level rules; [`roi`]: the optional Rope3D ROI-mask filter.
 //!
@@ -20,6 +21,7 @@
 pub mod binned;
 pub mod config;
 pub mod error;
+pub mod error_analysis;
 pub mod evaluate;
 pub mod iou;
 pub mod kitti_ap;

@@ -113,6 +113,27 @@ pub fn write_analysis(
     Ok((json_path, png_path))
 }
 
+/// Writes an error analysis under `dir`: `errors.json`, `errors.txt` and `errors-<class>.png`
+/// (AP per range bin, one curve per oracle); returns the paths written.
+pub fn write_error_analysis(
+    report: &cobev_eval::error_analysis::ErrorReport,
+    dir: &Path,
+) -> Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(dir).map_err(|e| cobev_data::DataError::io(dir, e))?;
+    let json_path = dir.join("errors.json");
+    let text = serde_json::to_string_pretty(&report.to_json()).expect("json serialises");
+    cobev_data::error::write_atomic(&json_path, text.as_bytes())?;
+    let txt = dir.join("errors.txt");
+    cobev_data::error::write_atomic(&txt, report.table().as_bytes())?;
+    let mut out = vec![json_path, txt];
+    for (c, name) in report.classes.iter().enumerate() {
+        let png = dir.join(format!("errors-{}.png", name.to_lowercase()));
+        report.plot(c).save_png(&png, 1200, 700)?;
+        out.push(png);
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -601,6 +601,49 @@ pub struct AnalysisInput {
     pub config: TrainConfig,
 }
 
+/// One checkpoint's predictions on the first `limit` frames of a split of its config.
+fn checkpoint_frames(
+    inp: &AnalysisInput,
+    split: &str,
+    protocol: cobev_eval::Protocol,
+    limit: Option<usize>,
+    progress: bool,
+) -> Result<Vec<cobev_eval::FrameLabels>> {
+    let (_vm, det, _) = from_checkpoint(&inp.checkpoint, &inp.config.model)?;
+    let ds = open_split(&inp.config, split)?;
+    check_files(&ds)?;
+    let p = DetectorPredictor::new(&det, &ds, protocol, inp.config.train.batch_size);
+    let opts = InferOptions {
+        limit,
+        progress,
+        ..Default::default()
+    };
+    Ok(run_inference(&ds, &p, &opts)?.frames)
+}
+
+/// `cobev analyze --errors --checkpoint …`: where one checkpoint's AP goes on a split
+/// (`cobev_eval::error_analysis`); `errors.json/.txt` and one `errors-<class>.png` per class
+/// under the output folder.
+pub fn analyze_errors_checkpoint(
+    inp: &AnalysisInput,
+    split: &str,
+    spec: &cobev_eval::error_analysis::ErrorSpec,
+    sel: Option<&ApSelect>,
+    limit: Option<usize>,
+    out_dir: &Path,
+    progress: bool,
+) -> Result<(cobev_eval::error_analysis::ErrorReport, Vec<PathBuf>)> {
+    configure_threads(inp.config.threads);
+    let eval_cfg = eval_config(&inp.config)?;
+    let sel = sel
+        .cloned()
+        .unwrap_or_else(|| ApSelect::headline(&eval_cfg));
+    let frames = checkpoint_frames(inp, split, eval_cfg.protocol, limit, progress)?;
+    let report = cobev_eval::error_analysis::error_analysis(&frames, &eval_cfg, spec, &sel)?;
+    let written = crate::analysis::write_error_analysis(&report, out_dir)?;
+    Ok((report, written))
+}
+
 /// Options of [`analyze_checkpoints`].
 #[derive(Debug, Clone)]
 pub struct AnalyzeRun {
@@ -649,19 +692,10 @@ pub fn analyze_checkpoints(
     };
     let mut runs = Vec::new();
     for inp in inputs {
-        let (_vm, det, _) = from_checkpoint(&inp.checkpoint, &inp.config.model)?;
-        let ds = open_split(&inp.config, split)?;
-        check_files(&ds)?;
-        let p = DetectorPredictor::new(&det, &ds, eval_cfg.protocol, inp.config.train.batch_size);
-        let opts = InferOptions {
-            limit,
-            progress,
-            ..Default::default()
-        };
-        let out = run_inference(&ds, &p, &opts)?;
+        let frames = checkpoint_frames(inp, split, eval_cfg.protocol, limit, progress)?;
         runs.push(analyze_run(
             &inp.label,
-            &out.frames,
+            &frames,
             &eval_cfg,
             spec,
             heights.as_deref(),
