@@ -9,7 +9,6 @@ use cobev_pipeline::analysis::{analyze_run, camera_heights, write_analysis};
 use cobev_pipeline::config::TrainConfig;
 use cobev_pipeline::run::{eval_checkpoint, train_config, EvalRun, TrainRun};
 use cobev_synth::{generate, SynthConfig, SynthSummary};
-use cobev_viz::{BoxKind, FrameBox};
 
 use super::inspect;
 
@@ -52,6 +51,9 @@ pub struct Args {
     /// Only generate and inspect (no training).
     #[arg(long)]
     pub no_train: bool,
+    /// Detections scoring below this are left out of the overlays (they are all evaluated).
+    #[arg(long, default_value_t = 0.3, value_parser = super::unit_interval)]
+    pub display_threshold: f64,
 }
 
 /// Step 1: the default synthetic set.
@@ -103,30 +105,20 @@ fn demo_config(out: &Path, data: &SynthSummary) -> anyhow::Result<TrainConfig> {
     Ok(TrainConfig::from_file(&path)?)
 }
 
-/// Pictures of the first val frames: GT (thin) and detections (thick, with scores).
+/// Pictures of the first val frames: the detections scoring at least `min_score` over the
+/// ground truth (`cobev_pipeline::overlay`).
 fn step_overlays(
     out: &Path,
     cfg: &TrainConfig,
     frames: &[cobev_eval::FrameLabels],
+    min_score: f64,
 ) -> anyhow::Result<Vec<PathBuf>> {
     let ds = cfg.split_spec("val")?.open()?;
     let mut written = Vec::new();
     for (i, f) in frames.iter().enumerate().take(4) {
         let s = ds.load(i)?;
-        let mut boxes = cobev_viz::sample_boxes(&s);
-        for o in &f.pred {
-            if let Some(cb) = o.cam_box() {
-                boxes.push(FrameBox {
-                    ebox: Some(cb.to_ego(&s.calib)),
-                    bbox: Some(o.bbox),
-                    class: o.kind.clone(),
-                    kind: BoxKind::Prediction,
-                    score: o.score,
-                });
-            }
-        }
-        let title = format!("{} GT + detections", s.id);
-        let panel = cobev_viz::inspect_panel(&s.image, &s.calib, &boxes, &[], &title);
+        let panel =
+            cobev_pipeline::overlay::detection_panel(&s, &f.pred, &cfg.model.grid, min_score);
         let p = out.join("overlays").join(format!("{}.png", s.id));
         cobev_viz::save_png(&panel, &p)?;
         written.push(p);
@@ -212,7 +204,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let h = cobev_pipeline::run::headline_json(&eval.result);
     println!("val {} {}: {}", h["protocol"], h["headline"], h["ap"]);
 
-    let overlays = step_overlays(&a.out, &cfg, &eval.frames)?;
+    let overlays = step_overlays(&a.out, &cfg, &eval.frames, a.display_threshold)?;
 
     let eval_cfg = cobev_pipeline::run::eval_config(&cfg)?;
     let sel = ApSelect::headline(&eval_cfg);

@@ -32,3 +32,11 @@ impl DeviceArg {
         Ok(())
     }
 }
+
+/// A flag value in [0, 1] (a score threshold).
+pub fn unit_interval(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
+        _ => Err(format!("{s:?}: expected a number from 0 to 1")),
+    }
+}

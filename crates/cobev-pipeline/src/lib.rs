@@ -28,7 +28,9 @@
 //!   Python, mapped, checked and written as a checkpoint.
 //! * [`ceiling`]: a config's geometric ceiling (ground truth snapped to its frustum and bins).
 //! * [`learning_curve`]: every checkpoint of a run evaluated, AP against the step (JSON, PNG).
-//! * [`analysis`]: range- and camera-height-binned AP of one or several models on one figure.
+//! * [`analysis`]: range- and camera-height-binned AP of one or several models on one figure,
+//!   and the error analysis's files.
+//! * [`overlay`]: detection pictures (display threshold, out-of-range ground truth).
 
 pub mod analysis;
 pub mod bn_fold;
@@ -51,6 +53,7 @@ pub mod metrics;
 pub mod model;
 pub mod optim;
 pub mod outdir;
+pub mod overlay;
 pub mod robustness;
 pub mod run;
 pub mod schedule;

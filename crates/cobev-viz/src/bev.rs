@@ -17,6 +17,9 @@ use crate::text::{draw_text, Anchor};
 pub enum BoxKind {
     GroundTruth,
     Prediction,
+    /// Ground truth the detector cannot see: outside its BEV grid (drawn dashed grey, so that a
+    /// missing detection there is not read as a miss).
+    OutOfRange,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -229,7 +232,11 @@ impl BevPlot {
         }
         // Ground truth first so that predictions stay visible on top of it.
         let mut order: Vec<&BevBox> = self.boxes.iter().collect();
-        order.sort_by_key(|b| b.kind == BoxKind::Prediction);
+        order.sort_by_key(|b| match b.kind {
+            BoxKind::OutOfRange => 0,
+            BoxKind::GroundTruth => 1,
+            BoxKind::Prediction => 2,
+        });
         for b in order {
             self.draw_box(&mut img, b);
         }
@@ -271,6 +278,18 @@ impl BevPlot {
                 }
                 line(img, centre, front, Stroke::new(b.color, 1.0));
             }
+            BoxKind::OutOfRange => {
+                for i in 0..4 {
+                    dashed_line(
+                        img,
+                        pts[i],
+                        pts[(i + 1) % 4],
+                        Stroke::new(color::OUT_OF_RANGE, 1.0),
+                        2.0,
+                        3.0,
+                    );
+                }
+            }
         }
         if let Some(t) = &b.label {
             let right = pts.iter().map(|p| p.0).fold(f64::NEG_INFINITY, f64::max);
@@ -291,6 +310,7 @@ impl BevPlot {
         let mut x = img.width() as f64 - MARGIN_R - 4.0;
         let y = 24.0;
         for (kind, name) in [
+            (BoxKind::OutOfRange, "GT out of range"),
             (BoxKind::Prediction, "prediction"),
             (BoxKind::GroundTruth, "ground truth"),
         ] {
@@ -330,6 +350,7 @@ pub fn kind_color(kind: BoxKind) -> Rgb<u8> {
     match kind {
         BoxKind::GroundTruth => color::GT,
         BoxKind::Prediction => color::PRED,
+        BoxKind::OutOfRange => color::OUT_OF_RANGE,
     }
 }
 

@@ -32,6 +32,8 @@ pub fn class_color(name: &str) -> Rgb<u8> {
 pub const GT: Rgb<u8> = Rgb([40, 200, 80]);
 /// Predictions drawn in BEV plots and overlays when no per-class colour is wanted.
 pub const PRED: Rgb<u8> = Rgb([235, 60, 50]);
+/// Ground truth outside a detector's grid.
+pub const OUT_OF_RANGE: Rgb<u8> = Rgb([150, 150, 150]);
 
 /// Distinct colours for plot series (colour-blind-friendly "Tableau 10" order).
 pub const PALETTE: [Rgb<u8>; 10] = [

@@ -55,22 +55,39 @@ fn scales(width: u32) -> (f64, u32) {
     ((f).clamp(1.2, 3.0), ((f * 0.67).round() as u32).clamp(1, 3))
 }
 
-/// A copy of `image` with every box drawn: 3D wireframes (front face crossed) in the class
-/// colour, solid for ground truth and thinner for predictions, with a class tag; 2D-only boxes
-/// dashed.
+/// A copy of `image` with every box drawn: 3D wireframes in the class colour, 2D-only boxes
+/// dashed. Among detections ground truth is the background: predictions are drawn bold with
+/// the front face crossed and a "class score" tag; ground truth thin, paler and untagged (tagged
+/// when the frame has no predictions, as `cobev inspect` draws it); out-of-range ground truth
+/// thin grey with an "out of range" tag.
 pub fn draw_frame_boxes(image: &RgbImage, calib: &CameraCalib, boxes: &[FrameBox]) -> RgbImage {
     let mut img = image.clone();
     let (lw, ts) = scales(img.width());
+    let with_predictions = boxes.iter().any(|b| b.kind == BoxKind::Prediction);
     for b in boxes {
-        let color = class_color(&b.class);
-        let width = match b.kind {
-            BoxKind::GroundTruth => lw,
-            BoxKind::Prediction => (lw * 0.7).max(1.0),
+        let class = class_color(&b.class);
+        let pale = |c: image::Rgb<u8>| image::Rgb(c.0.map(|v| ((v as u16 + 255) / 2) as u8));
+        let (color, width, front, tag) = match b.kind {
+            BoxKind::Prediction => (class, lw, true, Some(b.tag())),
+            BoxKind::GroundTruth if with_predictions => {
+                (pale(class), (lw * 0.6).max(1.0), false, None)
+            }
+            BoxKind::GroundTruth => (class, lw, true, Some(b.tag())),
+            BoxKind::OutOfRange => (
+                crate::color::OUT_OF_RANGE,
+                (lw * 0.6).max(1.0),
+                false,
+                Some("out of range".to_string()),
+            ),
         };
         match b.ebox {
             Some(e) => {
-                if let Some(ext) = draw_ego_box(&mut img, calib, &e, BoxStyle::new(color, width)) {
-                    draw_tag(&mut img, ext[0], ext[1], &b.tag(), color, ts);
+                let style = BoxStyle {
+                    mark_front: front,
+                    ..BoxStyle::new(color, width)
+                };
+                if let (Some(ext), Some(t)) = (draw_ego_box(&mut img, calib, &e, style), tag) {
+                    draw_tag(&mut img, ext[0], ext[1], &t, color, ts);
                 }
             }
             None => {
@@ -130,7 +147,11 @@ pub fn frame_bev(calib: &CameraCalib, boxes: &[FrameBox], height_px: u32, title:
             let label = matches!(b.kind, BoxKind::Prediction)
                 .then(|| b.score.map(|s| format!("{s:.2}")))
                 .flatten();
-            p.add_box(e, class_color(&b.class), b.kind, label);
+            let color = match b.kind {
+                BoxKind::OutOfRange => crate::color::OUT_OF_RANGE,
+                _ => class_color(&b.class),
+            };
+            p.add_box(e, color, b.kind, label);
         }
     }
     p
