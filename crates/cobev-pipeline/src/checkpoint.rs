@@ -54,6 +54,10 @@ pub struct CheckpointState {
     pub optimizer: Option<AdamWState>,
     /// Loss of the last step before the checkpoint.
     pub last_loss: Option<f64>,
+    /// The learning-rate schedule's run progress at the checkpoint (`schedule` module docs);
+    /// absent in older checkpoints and weight-only ones.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub progress: Option<f64>,
 }
 
 impl CheckpointState {
@@ -594,6 +598,7 @@ mod tests {
             train_config: serde_json::Value::Null,
             optimizer: None,
             last_loss: Some(0.25),
+            progress: None,
         }
     }
 

@@ -704,6 +704,7 @@ mod tests {
             train_config: serde_json::Value::Null,
             optimizer: None,
             last_loss: None,
+            progress: None,
         };
         let ck = dir.join("ck");
         checkpoint::save(&ck, &vm, None, &st).unwrap();

@@ -325,6 +325,7 @@ pub fn import(input: &Path, opts: &ImportOptions, out: &Path) -> Result<ImportRe
         train_config: record,
         optimizer: None,
         last_loss: None,
+        progress: None,
     };
     checkpoint::save(out, &vm, None, &state)?;
     Ok(ImportReport {

@@ -26,6 +26,9 @@ pub struct TrainRecord {
     #[serde(default)]
     pub losses: BTreeMap<String, f64>,
     pub lr: f64,
+    /// The schedule's run progress at this step (`schedule` module docs).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub progress: Option<f64>,
     pub grad_norm: f64,
     pub samples_per_s: f64,
     pub elapsed_s: f64,
@@ -177,6 +180,7 @@ mod tests {
             loss,
             losses,
             lr: 1e-3,
+            progress: None,
             grad_norm: 1.0,
             samples_per_s: 2.0,
             elapsed_s: step as f64,

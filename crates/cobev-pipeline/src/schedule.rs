@@ -1,5 +1,13 @@
 //! The learning rate: the reference's scaling rule and its per-epoch MultiStepLR, with an
-//! optional linear warm-up over the first steps (off by default; the reference has none).
+//! optional linear warm-up over the first steps (off by default; the reference has none), and
+//! two decays over the run's *progress* for budgeted runs: step decays at fractions of the run
+//! (`milestone_fractions`) and a cosine (`cosine`).
+//!
+//! Progress p ∈ [0, 1] is the larger of the step fraction (steps taken over the run's step
+//! budget: `max_steps`, or the epochs' steps) and, under a wall-clock budget (`--minutes`), the
+//! time fraction of it: so a run stopped by its time budget ends on the decayed rate wherever
+//! it stops. Under a time budget the rate of each step depends on the machine's speed, so two
+//! such runs no longer share a loss trace; without one the schedule is a function of the step.
 //!
 //! Reference (`bev_height_lss_r50_*.py`, `configure_optimizers`):
 //! `lr = basic_lr_per_img · batch_size_per_device · gpus` with `basic_lr_per_img = 2e-4 / 64`,
@@ -35,8 +43,23 @@ pub struct MultiStepLr {
     /// `gamma`: for budgeted runs shorter than a few epochs.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub milestone_steps: Vec<u64>,
+    /// Fractions of the run's progress (see the module docs) at which the rate is also
+    /// multiplied by `gamma`.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub milestone_fractions: Vec<f64>,
     pub gamma: f64,
     pub warmup: Option<Warmup>,
+    /// Cosine decay over the run's progress, on top of the rest.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cosine: Option<Cosine>,
+}
+
+/// `lr · (f + (1 − f)·(1 + cos πp)/2)`: from the full rate at p = 0 to `final_factor` of it at
+/// the end of the run (p = 1).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Cosine {
+    pub final_factor: f64,
 }
 
 impl Default for MultiStepLr {
@@ -45,8 +68,10 @@ impl Default for MultiStepLr {
         MultiStepLr {
             milestones: vec![19, 23],
             milestone_steps: Vec::new(),
+            milestone_fractions: Vec::new(),
             gamma: 0.1,
             warmup: None,
+            cosine: None,
         }
     }
 }
@@ -64,6 +89,25 @@ impl MultiStepLr {
                 "`milestone_steps` = {:?}: expected strictly increasing steps",
                 self.milestone_steps
             ));
+        }
+        if self.milestone_fractions.windows(2).any(|w| w[0] >= w[1])
+            || self
+                .milestone_fractions
+                .iter()
+                .any(|f| !(f.is_finite() && *f > 0.0 && *f < 1.0))
+        {
+            return Err(format!(
+                "`milestone_fractions` = {:?}: expected strictly increasing fractions in (0, 1)",
+                self.milestone_fractions
+            ));
+        }
+        if let Some(c) = &self.cosine {
+            if !(c.final_factor.is_finite() && (0.0..=1.0).contains(&c.final_factor)) {
+                return Err(format!(
+                    "`cosine.final_factor` = {}: expected a value in [0, 1]",
+                    c.final_factor
+                ));
+            }
         }
         if !(self.gamma.is_finite() && self.gamma > 0.0 && self.gamma <= 1.0) {
             return Err(format!(
@@ -83,11 +127,17 @@ impl MultiStepLr {
     }
 
     /// The rate for the optimizer step `step` (0-based, counted over the whole run) taken
-    /// during epoch `epoch` (0-based).
-    pub fn lr(&self, base_lr: f64, epoch: usize, step: u64) -> f64 {
+    /// during epoch `epoch` (0-based) at run progress `progress` (module docs).
+    pub fn lr(&self, base_lr: f64, epoch: usize, step: u64, progress: f64) -> f64 {
+        let p = progress.clamp(0.0, 1.0);
         let decays = self.milestones.iter().filter(|&&m| m <= epoch).count()
-            + self.milestone_steps.iter().filter(|&&m| m <= step).count();
-        let lr = base_lr * self.gamma.powi(decays as i32);
+            + self.milestone_steps.iter().filter(|&&m| m <= step).count()
+            + self.milestone_fractions.iter().filter(|&&f| f <= p).count();
+        let mut lr = base_lr * self.gamma.powi(decays as i32);
+        if let Some(c) = self.cosine {
+            let f = c.final_factor;
+            lr *= f + (1.0 - f) * 0.5 * (1.0 + (std::f64::consts::PI * p).cos());
+        }
         match self.warmup {
             Some(w) if step < w.steps => {
                 let f = w.start_factor + (1.0 - w.start_factor) * step as f64 / w.steps as f64;
@@ -109,11 +159,12 @@ mod tests {
             milestone_steps: vec![100, 150],
             gamma: 0.5,
             warmup: None,
+            ..Default::default()
         };
-        assert_eq!(s.lr(1.0, 0, 99), 1.0);
-        assert_eq!(s.lr(1.0, 0, 100), 0.5);
-        assert_eq!(s.lr(1.0, 3, 149), 0.5);
-        assert_eq!(s.lr(1.0, 3, 150), 0.25);
+        assert_eq!(s.lr(1.0, 0, 99, 0.0), 1.0);
+        assert_eq!(s.lr(1.0, 0, 100, 0.0), 0.5);
+        assert_eq!(s.lr(1.0, 3, 149, 0.0), 0.5);
+        assert_eq!(s.lr(1.0, 3, 150, 0.0), 0.25);
         let bad = MultiStepLr {
             milestone_steps: vec![5, 5],
             ..s
@@ -131,28 +182,65 @@ mod tests {
     fn multistep_matches_pytorch_milestone_semantics() {
         let s = MultiStepLr::default();
         // PyTorch: after e scheduler steps lr = base·γ^bisect_right(milestones, e).
-        assert_eq!(s.lr(1.0, 0, 0), 1.0);
-        assert_eq!(s.lr(1.0, 18, 0), 1.0);
-        assert!((s.lr(1.0, 19, 0) - 0.1).abs() < 1e-15);
-        assert!((s.lr(1.0, 22, 0) - 0.1).abs() < 1e-15);
-        assert!((s.lr(1.0, 23, 0) - 0.01).abs() < 1e-15);
-        assert!((s.lr(1.0, 99, 0) - 0.01).abs() < 1e-15);
+        assert_eq!(s.lr(1.0, 0, 0, 0.0), 1.0);
+        assert_eq!(s.lr(1.0, 18, 0, 0.0), 1.0);
+        assert!((s.lr(1.0, 19, 0, 0.0) - 0.1).abs() < 1e-15);
+        assert!((s.lr(1.0, 22, 0, 0.0) - 0.1).abs() < 1e-15);
+        assert!((s.lr(1.0, 23, 0, 0.0) - 0.01).abs() < 1e-15);
+        assert!((s.lr(1.0, 99, 0, 0.5) - 0.01).abs() < 1e-15);
     }
 
     #[test]
     fn warmup_ramps_linearly_then_hands_over() {
         let s = MultiStepLr {
             milestones: vec![],
-            milestone_steps: vec![],
             gamma: 0.1,
             warmup: Some(Warmup {
                 steps: 10,
                 start_factor: 0.1,
             }),
+            ..Default::default()
         };
-        assert!((s.lr(2.0, 0, 0) - 0.2).abs() < 1e-15);
-        assert!((s.lr(2.0, 0, 5) - 1.1).abs() < 1e-15);
-        assert_eq!(s.lr(2.0, 3, 10), 2.0);
+        assert!((s.lr(2.0, 0, 0, 0.0) - 0.2).abs() < 1e-15);
+        assert!((s.lr(2.0, 0, 5, 0.0) - 1.1).abs() < 1e-15);
+        assert_eq!(s.lr(2.0, 3, 10, 0.0), 2.0);
+    }
+
+    #[test]
+    fn progress_decays_end_on_the_decayed_rate() {
+        let s = MultiStepLr {
+            milestones: vec![],
+            milestone_fractions: vec![0.7, 0.9],
+            gamma: 0.2,
+            ..Default::default()
+        };
+        assert_eq!(s.lr(1.0, 0, 5, 0.69), 1.0);
+        assert!((s.lr(1.0, 0, 5, 0.7) - 0.2).abs() < 1e-15);
+        assert!((s.lr(1.0, 0, 5, 1.0) - 0.04).abs() < 1e-15);
+        let c = MultiStepLr {
+            milestones: vec![],
+            cosine: Some(Cosine { final_factor: 0.01 }),
+            warmup: Some(Warmup {
+                steps: 10,
+                start_factor: 0.1,
+            }),
+            ..Default::default()
+        };
+        assert!((c.lr(1.0, 0, 0, 0.0) - 0.1).abs() < 1e-15);
+        assert!((c.lr(1.0, 0, 20, 0.5) - 0.505).abs() < 1e-12);
+        assert!((c.lr(1.0, 0, 20, 1.0) - 0.01).abs() < 1e-12);
+        // Past the end (a resumed run with more steps): the final rate.
+        assert!((c.lr(1.0, 0, 20, 3.0) - 0.01).abs() < 1e-12);
+        let bad = MultiStepLr {
+            milestone_fractions: vec![0.5, 1.0],
+            ..c.clone()
+        };
+        assert!(bad.validate().unwrap_err().contains("milestone_fractions"));
+        let bad = MultiStepLr {
+            cosine: Some(Cosine { final_factor: 1.5 }),
+            ..c
+        };
+        assert!(bad.validate().unwrap_err().contains("cosine.final_factor"));
     }
 
     #[test]

@@ -358,6 +358,9 @@ where
     checkpoint::clean_temporaries(out)?;
     let existing = checkpoint::latest(out)?;
     let mut last_checkpoint = None;
+    // The run's progress where this process starts (the schedule's p, module docs of
+    // `schedule`): stored in checkpoints, so that a resumed time-budgeted run continues it.
+    let mut start_progress = 0.0;
     let mut pos = Position {
         epoch: 0,
         batch: 0,
@@ -392,6 +395,7 @@ where
             checkpoint::load_model(&dir, varmap)?;
             checkpoint::load_optimizer(&dir, &st, &mut opt)?;
             seed = st.seed;
+            start_progress = st.progress.unwrap_or(0.0);
             pos = Position {
                 epoch: st.epoch,
                 batch: st.batch_in_epoch,
@@ -432,28 +436,43 @@ where
     );
     bar.set_position(pos.step.min(total_steps));
 
-    let save = |pos: &Position, opt: &AdamW, last_loss: Option<f64>| -> Result<PathBuf> {
-        let dir = out
-            .join(CHECKPOINT_DIR)
-            .join(CheckpointState::dir_name(pos.step));
-        let state = CheckpointState {
-            format: checkpoint::FORMAT.into(),
-            epoch: pos.epoch,
-            batch_in_epoch: pos.batch,
-            global_step: pos.step,
-            seed,
-            config_hash: checkpoint::fingerprint(&run.model_config),
-            model_config: run.model_config.clone(),
-            train_config: run.train_config.clone(),
-            optimizer: Some(opt.state()),
-            last_loss,
+    let save =
+        |pos: &Position, opt: &AdamW, last_loss: Option<f64>, progress: f64| -> Result<PathBuf> {
+            let dir = out
+                .join(CHECKPOINT_DIR)
+                .join(CheckpointState::dir_name(pos.step));
+            let state = CheckpointState {
+                format: checkpoint::FORMAT.into(),
+                epoch: pos.epoch,
+                batch_in_epoch: pos.batch,
+                global_step: pos.step,
+                seed,
+                config_hash: checkpoint::fingerprint(&run.model_config),
+                model_config: run.model_config.clone(),
+                train_config: run.train_config.clone(),
+                optimizer: Some(opt.state()),
+                last_loss,
+                progress: Some(progress),
+            };
+            checkpoint::save(&dir, varmap, Some(opt), &state)?;
+            tracing::info!("checkpoint {}", dir.display());
+            Ok(dir)
         };
-        checkpoint::save(&dir, varmap, Some(opt), &state)?;
-        tracing::info!("checkpoint {}", dir.display());
-        Ok(dir)
-    };
 
     let started = Instant::now();
+    let time_budget = run
+        .deadline
+        .map(|d| d.saturating_duration_since(started).as_secs_f64().max(1e-3));
+    // p = max(step fraction, time fraction); under a time budget the time fraction runs from
+    // the progress the run had when this process took it over.
+    let progress_at = |step: u64| -> f64 {
+        let by_steps = step as f64 / total_steps.max(1) as f64;
+        let by_time = time_budget.map_or(0.0, |b| {
+            start_progress + (1.0 - start_progress) * started.elapsed().as_secs_f64() / b
+        });
+        by_steps.max(by_time).clamp(0.0, 1.0)
+    };
+    let mut progress = start_progress;
     let mut losses = Vec::new();
     let mut samples_done = 0usize;
     let mut last_loss = None;
@@ -479,7 +498,8 @@ where
         for item in prefetch {
             let (bs, batch) = item?;
             let step = pos.step;
-            let lr = opts.schedule.lr(opts.base_lr(), epoch, step);
+            progress = progress_at(step).max(progress);
+            let lr = opts.schedule.lr(opts.base_lr(), epoch, step, progress);
             opt.set_lr(lr);
             model.begin_step(step);
             let out_losses = model.losses(&batch)?;
@@ -537,6 +557,7 @@ where
                 loss,
                 losses: parts,
                 lr,
+                progress: Some(progress),
                 grad_norm,
                 samples_per_s: sps,
                 elapsed_s: started.elapsed().as_secs_f64(),
@@ -552,17 +573,17 @@ where
                 .checkpoint_every_steps
                 .is_some_and(|k| pos.step.is_multiple_of(k));
             if budget_hit(pos.step) {
-                last_checkpoint = Some(save(&pos, &opt, last_loss)?);
+                last_checkpoint = Some(save(&pos, &opt, last_loss, progress)?);
                 tracing::info!("reached max_steps = {}", pos.step);
                 break 'epochs;
             }
             if run.deadline.is_some_and(|d| Instant::now() >= d) {
-                last_checkpoint = Some(save(&pos, &opt, last_loss)?);
+                last_checkpoint = Some(save(&pos, &opt, last_loss, progress)?);
                 tracing::info!("time budget used up at step {}", pos.step);
                 break 'epochs;
             }
             if periodic && !epoch_done {
-                last_checkpoint = Some(save(&pos, &opt, last_loss)?);
+                last_checkpoint = Some(save(&pos, &opt, last_loss, progress)?);
             }
             if epoch_done {
                 break;
@@ -603,7 +624,7 @@ where
                 .checkpoint_every_steps
                 .is_some_and(|k| pos.step.is_multiple_of(k));
         if ck_due {
-            last_checkpoint = Some(save(&pos, &opt, last_loss)?);
+            last_checkpoint = Some(save(&pos, &opt, last_loss, progress)?);
         }
         if let Err(e) = plot_loss_curve(
             &read_log(&mlog_path)?,
