@@ -20,10 +20,11 @@ pub struct ClassMap {
 }
 
 /// Names of the presets accepted by [`ClassMap::preset`].
-pub const PRESETS: [&str; 8] = [
+pub const PRESETS: [&str; 9] = [
     "dair-kitti",
     "dair-official-kitti",
     "dair-train",
+    "dair-train-merged",
     "dair-eval",
     "rope3d-kitti",
     "rope3d-coarse",
@@ -95,6 +96,28 @@ impl ClassMap {
                     ("car", &["car", "van"]),
                     ("truck", &["truck"]),
                     ("bus", &["bus"]),
+                    (
+                        "bicycle",
+                        &[
+                            "cyclist",
+                            "bicycle",
+                            "tricyclist",
+                            "motorcycle",
+                            "motorcyclist",
+                            "barrowlist",
+                            "barrow",
+                        ],
+                    ),
+                    ("pedestrian", &["pedestrian"]),
+                    ("traffic_cone", &["traffic_cone", "trafficcone"]),
+                ],
+            ),
+            // dair-train with every vehicle type in `car`: the protocol scores car, van,
+            // truck and bus as one class (Car), so a head can learn them as one.
+            "dair-train-merged" => build(
+                name,
+                &[
+                    ("car", &["car", "van", "truck", "bus"]),
                     (
                         "bicycle",
                         &[
