@@ -459,6 +459,19 @@ impl BdaParams {
         check_value("scale", self.scale, 0.0, 100.0, true, false)
     }
 
+    /// This bda composed with a mirror (`flip_dy` toggled): what a horizontally flipped image
+    /// needs. The ida lifts a flipped image's features back to their true rays, so each object
+    /// sits where it is but looks mirrored, as if seen at the observation angle −α instead of
+    /// α. Reflecting the lifted scene and its targets about any vertical plane negates every
+    /// observation angle (headings and the directions from the camera flip together), which
+    /// makes the targets agree with the mirrored appearance again.
+    pub fn mirrored(&self) -> BdaParams {
+        BdaParams {
+            flip_dy: !self.flip_dy,
+            ..*self
+        }
+    }
+
     /// bda[:3,:3] = F·S·Rz(θ): rotation first, then the uniform scale, then the flips.
     pub fn linear(&self) -> Matrix3<f64> {
         let f = Matrix3::from_diagonal(&Vec3::new(
@@ -535,6 +548,10 @@ pub struct BdaAugConfig {
     pub rot_lim_deg: [f64; 2],
     /// [min, max] of the scale.
     pub scale_lim: [f64; 2],
+    /// Independent BEV flips. A BEV flip mirrors the lifted features' positions and the
+    /// targets' headings but not what the image shows, so the heading of every object whose
+    /// observation angle is not 0 or 180° contradicts its appearance on those samples; prefer
+    /// [`AugmentConfig::mirror`], which ties the flip to an image flip.
     pub flip_dx_prob: f64,
     pub flip_dy_prob: f64,
 }
@@ -601,12 +618,29 @@ pub struct AugmentConfig {
     /// Camera perturbation of training samples (the paper's "random 2D rotation and scaling",
     /// applied with probability 0.5 as in the reference code).
     pub perturbation: PerturbConfig,
+    /// A horizontal image flip (`ida.random.flip_prob`) comes with the BEV mirror that makes the
+    /// sample a consistent mirrored scene ([`BdaParams::mirrored`]). Without it a flipped
+    /// image is lifted back to the true positions, so every object keeps its position and
+    /// heading while its appearance is mirrored: a car crossing the view looks as if it drove
+    /// the other way, and its heading cannot be learnt from it. Not in the reference (whose
+    /// released configs flip nothing).
+    pub mirror: bool,
 }
 
 impl AugmentConfig {
     pub fn validate(&self) -> Result<(), ParamError> {
         self.ida.validate().map_err(|e| e.within("ida"))?;
         self.bda.validate().map_err(|e| e.within("bda"))?;
+        if self.mirror && (self.bda.flip_dx_prob > 0.0 || self.bda.flip_dy_prob > 0.0) {
+            return Err(ParamError::new(
+                "bda.flip_dy_prob",
+                format!(
+                    "{} (flip_dx_prob {})",
+                    self.bda.flip_dy_prob, self.bda.flip_dx_prob
+                ),
+                "0 for both with `mirror`: the BEV flip is then tied to the image flip",
+            ));
+        }
         self.perturbation
             .validate()
             .map_err(|e| e.within("perturbation"))

@@ -1186,6 +1186,13 @@ pub enum RyConvention {
     /// ry from [`EgoBox::to_cam`] (heading in the camera's ground-aligned frame), alpha =
     /// [`crate::frames::CamBox::alpha`]: a consistent pair.
     Geometric,
+    /// The label converter's pair applied to a physical heading: what `BevHeight` writes here,
+    /// and what detections of the physical box convention are exported with
+    /// (`cobev_model::decode::to_kitti`), so that their headings read like the benchmark's
+    /// labels. (The converter's ry ignores the camera's yaw about the ego z axis: a label's ry
+    /// differs from the geometric one by that yaw, up to 6° on the synthetic cameras, and
+    /// detections must share the quirk to overlap their labels.)
+    LabelConverter,
 }
 
 /// Options of [`objects_to_kitti`].
@@ -1292,7 +1299,7 @@ pub fn objects_to_kitti(
         let b = o.ego_box();
         let bottom = transform_point(ego2cam, &b.bottom_center());
         let (alpha, ry) = match conv.ry {
-            RyConvention::BevHeight => (
+            RyConvention::BevHeight | RyConvention::LabelConverter => (
                 alpha_bevheight(&b, ego2cam),
                 crate::frames::ry_bevheight_dair(o.rotation),
             ),

@@ -644,3 +644,53 @@ fn json_config_is_parsed_and_validated_on_load() {
     let e = AugmentConfig::from_json(unknown, "train.json").unwrap_err();
     assert!(e.to_string().starts_with("train.json:2:"), "{e}");
 }
+
+/// The observation angle of a box seen from `cam` (ego x, y): heading minus the azimuth of the
+/// box from the camera, wrapped.
+fn observation_angle(b: &EgoBox, cam: &Vec3) -> f64 {
+    wrap_angle(b.yaw - (b.center.y - cam.y).atan2(b.center.x - cam.x))
+}
+
+#[test]
+fn mirror_negates_every_observation_angle_as_the_flipped_image_does() {
+    // A flipped image shows every object at observation angle −α: the mirrored bda must turn
+    // the targets' α into −α as seen from the equally moved camera, the plain bda keep it.
+    let cam = Vec3::new(0.3, -0.4, 7.0);
+    for (rot, scale) in [(0.0, 1.0), (7.5, 1.03), (-9.0, 0.96)] {
+        let plain = BdaParams {
+            rotate_deg: rot,
+            scale,
+            ..BdaParams::IDENTITY
+        };
+        let mirror = plain.mirrored();
+        assert!(mirror.flip_dy && !plain.flip_dy);
+        for (x, y, yaw) in [(20.0, 5.0, 1.5), (45.0, -8.0, 0.2), (60.0, 12.0, -2.8)] {
+            let b = EgoBox {
+                center: Vec3::new(x, y, 0.8),
+                l: 4.5,
+                w: 1.8,
+                h: 1.5,
+                yaw,
+            };
+            let alpha = observation_angle(&b, &cam);
+            let seen = |p: &BdaParams| observation_angle(&p.apply_box(&b), &(p.linear() * cam));
+            assert!(wrap_angle(seen(&plain) - alpha).abs() < 1e-9);
+            assert!(
+                wrap_angle(seen(&mirror) + alpha).abs() < 1e-9,
+                "{rot} {x} {y}"
+            );
+        }
+    }
+    // The mirror replaces the independent BEV flips.
+    let mut cfg = AugmentConfig {
+        mirror: true,
+        ..Default::default()
+    };
+    cfg.validate().unwrap();
+    cfg.bda.flip_dy_prob = 0.5;
+    let e = cfg.validate().unwrap_err().to_string();
+    assert!(
+        e.contains("bda.flip_dy_prob") && e.contains("mirror"),
+        "{e}"
+    );
+}

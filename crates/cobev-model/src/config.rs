@@ -229,6 +229,10 @@ pub struct ImageBackboneConfig {
     pub frozen_stages: i32,
     /// Keep every BatchNorm in eval mode during training.
     pub norm_eval: bool,
+    /// Planes of the stem and of stage 1 (stage i has `width·2^i`): 64 as in torchvision,
+    /// whose weights need it; narrower trunks are cheaper to train from scratch.
+    #[serde(default = "default_width", skip_serializing_if = "is_default_width")]
+    pub width: usize,
     /// torchvision ResNet weights (`.pth` as torchvision publishes them, or converted
     /// `.safetensors`) loaded into the backbone before training. Without them nothing is
     /// frozen: `frozen_stages` applies only to pretrained weights (freezing a random stem
@@ -243,9 +247,18 @@ impl Default for ImageBackboneConfig {
             depth: 101,
             frozen_stages: 0,
             norm_eval: false,
+            width: default_width(),
             pretrained: None,
         }
     }
+}
+
+fn default_width() -> usize {
+    64
+}
+
+fn is_default_width(w: &usize) -> bool {
+    *w == default_width()
 }
 
 impl ImageBackboneConfig {
@@ -261,7 +274,8 @@ impl ImageBackboneConfig {
     /// Channels of C2..C5.
     pub fn stage_channels(&self) -> [usize; 4] {
         let e = if self.depth >= 50 { 4 } else { 1 };
-        [64 * e, 128 * e, 256 * e, 512 * e]
+        let w = self.width;
+        [w * e, 2 * w * e, 4 * w * e, 8 * w * e]
     }
 
     fn validate(&self) -> Result<(), ConfigError> {
@@ -277,6 +291,14 @@ impl ImageBackboneConfig {
                 "frozen_stages",
                 self.frozen_stages.to_string(),
                 "an integer in [-1, 4]",
+            ));
+        }
+        in_range("width", self.width, 4, 256)?;
+        if self.pretrained.is_some() && self.width != default_width() {
+            return Err(ConfigError::new(
+                "width",
+                self.width.to_string(),
+                "64 with `pretrained` (torchvision's ResNets are 64 wide)",
             ));
         }
         Ok(())
@@ -1183,6 +1205,22 @@ mod tests {
         let e = c.validate().unwrap_err();
         assert_eq!(e.field, "targets.gaussian_overlap");
         assert!(e.to_string().contains("(0, 1)"), "{e}");
+
+        let mut c = DetectorConfig::default();
+        c.backbone.width = 2;
+        assert_eq!(c.validate().unwrap_err().field, "backbone.width");
+        c.backbone.width = 32;
+        c.validate().unwrap();
+        assert_eq!(c.backbone.stage_channels(), [128, 256, 512, 1024]);
+        c.backbone.pretrained = Some("r101.pth".into());
+        let e = c.validate().unwrap_err();
+        assert!(
+            e.field == "backbone.width" && e.to_string().contains("pretrained"),
+            "{e}"
+        );
+        // The default width is not written, so older configs keep their fingerprint.
+        let j = serde_json::to_value(DetectorConfig::default()).unwrap();
+        assert!(j["backbone"].get("width").is_none());
     }
 
     #[test]

@@ -273,7 +273,9 @@ pub struct KittiExport {
     /// Training class names → evaluation classes (`dair-eval` or `rope3d-eval`); others dropped.
     pub class_map: ClassMap,
     /// `BevHeight`: the reference's ry = π/2 − yaw with its geometric alpha
-    /// ([`alpha_bevheight`]); `Geometric`: [`EgoBox::to_cam`]'s ry and [`cobev_data::frames::CamBox::alpha`].
+    /// ([`alpha_bevheight`]), for the reference's box convention; `LabelConverter`: the DAIR
+    /// label converter's ry = −π/2 − yaw with the same alpha, for physical headings;
+    /// `Geometric`: [`EgoBox::to_cam`]'s ry and [`cobev_data::frames::CamBox::alpha`].
     pub ry: RyConvention,
     pub box2d: Box2d,
     /// Round every number to this many decimals (`result2kitti`: 4); `None` keeps full precision.
@@ -356,6 +358,10 @@ pub fn to_kitti(
             RyConvention::BevHeight => (
                 alpha_bevheight(b, &ego2cam),
                 std::f64::consts::FRAC_PI_2 - b.yaw,
+            ),
+            RyConvention::LabelConverter => (
+                alpha_bevheight(b, &ego2cam),
+                cobev_data::frames::ry_bevheight_dair(b.yaw),
             ),
             RyConvention::Geometric => {
                 let cb = b.to_cam(calib);

@@ -74,8 +74,7 @@ pub fn nearest_bin(values: &[f64], x: f64, range: (f64, f64)) -> Option<usize> {
 
 /// The feature cell (row, column) whose frustum ray is nearest the pixel where camera-frame
 /// point `pc` lands in the network input (projected with K, moved by the camera's ida);
-/// `None` behind the camera or outside the input. The frustum's pixel grids are evenly spaced
-/// (`linspace(0, W − 1, fW)`), so the nearest ray is a rounding.
+/// `None` behind the camera or outside the input ([`Frustum::nearest_ray`]).
 pub fn frustum_cell(
     pc: &Vec3,
     cam: &LiftingCamera,
@@ -94,17 +93,7 @@ pub fn frustum_cell(
     if !(ua >= -0.5 && ua < w - 0.5 && va >= -0.5 && va < h - 0.5) {
         return None;
     }
-    let (fh, fw) = (frustum.feat_h(), frustum.feat_w());
-    let step = |len: f64, n: usize| {
-        if n > 1 {
-            (len - 1.0) / (n - 1) as f64
-        } else {
-            1.0
-        }
-    };
-    let col = ((ua / step(w, fw)).round() as usize).min(fw - 1);
-    let row = ((va / step(h, fh)).round() as usize).min(fh - 1);
-    Some((row, col))
+    Some(frustum.nearest_ray(ua, va))
 }
 
 /// The nearest point of every cell of one camera: (camera depth, height above ground) per cell.

@@ -45,6 +45,8 @@ pub fn image_backbone_config(cfg: &DetectorConfig) -> ResNetConfig {
     ResNetConfig {
         frozen_stages: cfg.backbone.effective_frozen_stages(),
         norm_eval: cfg.backbone.norm_eval,
+        stem_channels: cfg.backbone.width,
+        base_channels: cfg.backbone.width,
         ..ResNetConfig::image_backbone(cfg.backbone.depth)
     }
 }

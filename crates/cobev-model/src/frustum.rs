@@ -16,9 +16,20 @@
 //! * The paper's height Eq. wraps the expression in `⌊·⌋`. Taken literally that collapses every
 //!   bin of the 2 m DAIR range onto the integers −2, −1, 0, which cannot be what the α partition
 //!   is for, so the floor is not applied (it is read as the discretisation itself).
-//! * In both conventions N_D = ⌈(D_max − D₀)/step⌉ (`arange`'s count) and the pixel coordinates
-//!   are `linspace(0, W − 1, fW)` × `linspace(0, H − 1, fH)` (the paper does not say; this is the
-//!   reference's grid, not the cell centres `16k + 7.5`).
+//! * In both conventions N_D = ⌈(D_max − D₀)/step⌉ (`arange`'s count).
+//! * **Rays** (the pixel each feature cell is lifted along; the paper does not say): the
+//!   reference casts them at `linspace(0, W − 1, fW)` × `linspace(0, H − 1, fH)`, a grid
+//!   spaced `(W − 1)/(fW − 1)` instead of the stride s. Feature k of a stride-s map does not
+//!   sit there: through ResNet's padded convolutions (7×7/2 pad 3, max pool 3×3/2 pad 1, 3×3/2
+//!   pad 1 or 1×1/2) the receptive field of output k is centred on input pixel s·k, pixel
+//!   centres at integer coordinates (the convention of K and of the ida warp). The linspace
+//!   grid drifts from it by k·((W − 1)/(fW − 1) − s): 0 at the left and top, (s − 1) pixels at
+//!   the right and bottom edges (7 px at stride 8) — half a metre and more of lateral error at
+//!   60 m, and through the height branch, where a pixel row is a distance, metres of range.
+//!   `frustum.rays = receptive_field` casts each ray at its receptive-field centre,
+//!   `u_k = s·k`, `v_m = s·m` (not at the cell centre s·k + (s − 1)/2, which the convolutions
+//!   do not centre on); `linspace` (the default of both conventions for now) keeps the
+//!   reference's grid, bit for bit in the reference convention.
 //!
 //! So the paper's bins are the upper edges of the reference's cells, shifted by one bin.
 
@@ -156,6 +167,27 @@ pub struct FrustumConfig {
     pub downsample: usize,
     pub depth: DepthBins,
     pub height: HeightBins,
+    /// Where the rays are cast (module docs); absent: the convention's choice.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rays: Option<RayPlacement>,
+}
+
+/// The pixel grid the frustum's rays go through.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RayPlacement {
+    /// `u_k = s·k`: the receptive-field centres of a stride-s feature map (paper convention).
+    ReceptiveField,
+    /// `linspace(0, W − 1, fW)` (the reference's `create_frustum`).
+    Linspace,
+}
+
+impl RayPlacement {
+    /// The convention's choice: for now `linspace` in both (the receptive-field rays are being
+    /// A/B-tested on the CPU config before they become the paper convention's).
+    pub fn of(_convention: Convention) -> Self {
+        RayPlacement::Linspace
+    }
 }
 
 impl Default for FrustumConfig {
@@ -176,6 +208,7 @@ impl Default for FrustumConfig {
                 count: 90,
                 alpha: 1.5,
             },
+            rays: None,
         }
     }
 }
@@ -225,9 +258,20 @@ impl Frustum {
         cfg.validate()?;
         let (fh, fw) = cfg.feature_size();
         let [h, w] = cfg.final_dim;
+        let s = cfg.downsample as f64;
+        let (u, v) = match cfg.rays.unwrap_or(RayPlacement::of(convention)) {
+            RayPlacement::ReceptiveField => (
+                (0..fw).map(|k| s * k as f64).collect(),
+                (0..fh).map(|m| s * m as f64).collect(),
+            ),
+            RayPlacement::Linspace => (
+                linspace(0.0, (w - 1) as f64, fw, convention),
+                linspace(0.0, (h - 1) as f64, fh, convention),
+            ),
+        };
         Ok(Frustum {
-            u: linspace(0.0, (w - 1) as f64, fw, convention),
-            v: linspace(0.0, (h - 1) as f64, fh, convention),
+            u,
+            v,
             depth: cfg.depth.values(convention),
             height: cfg.height.values(convention),
             convention,
@@ -244,12 +288,27 @@ impl Frustum {
     pub fn pixels(&self) -> usize {
         self.u.len() * self.v.len()
     }
+
+    /// The feature (row, column) whose ray is nearest the input pixel (u, v): both grids are
+    /// evenly spaced, so it is a rounding (clamped to the map).
+    pub fn nearest_ray(&self, u: f64, v: f64) -> (usize, usize) {
+        let nearest = |grid: &[f64], x: f64| -> usize {
+            let n = grid.len();
+            if n < 2 {
+                return 0;
+            }
+            let step = (grid[n - 1] - grid[0]) / (n - 1) as f64;
+            let k = ((x - grid[0]) / step).round();
+            (k.max(0.0) as usize).min(n - 1)
+        };
+        (nearest(&self.v, v), nearest(&self.u, u))
+    }
 }
 
-/// `n` evenly spaced values from `start` to `end`. The reference convention reproduces
-/// `torch.linspace` in float32 bit for bit: step `(end − start)/(n − 1)` in f32, the first half
-/// counted up from `start`, the second half down from `end`, each value one fused multiply-add
-/// (checked against the fixtures' buffers).
+/// `n` evenly spaced values from `start` to `end`: `torch.linspace` in float32 bit for bit
+/// (step `(end − start)/(n − 1)` in f32, the first half counted up from `start`, the second
+/// half down from `end`, each value one fused multiply-add; checked against the fixtures'
+/// buffers), or in f64.
 fn linspace(start: f64, end: f64, n: usize, convention: Convention) -> Vec<f64> {
     if n == 1 {
         return vec![start];
@@ -283,13 +342,27 @@ mod tests {
 
     #[test]
     fn paper_defaults() {
-        let f = Frustum::new(&FrustumConfig::default(), Convention::Paper).unwrap();
+        let rf = FrustumConfig {
+            rays: Some(RayPlacement::ReceptiveField),
+            ..Default::default()
+        };
+        let f = Frustum::new(&rf, Convention::Paper).unwrap();
         assert_eq!((f.feat_h(), f.feat_w()), (54, 96));
         assert_eq!(f.depth.len(), 256);
         assert!((f.depth[0] - 2.4).abs() < 1e-12 && (f.depth[255] - 104.4).abs() < 1e-9);
         assert_eq!(f.height.len(), 90);
         assert!((f.height[89] - 0.0).abs() < 1e-12);
-        assert!((f.u[95] - 1535.0).abs() < 1e-9 && (f.v[53] - 863.0).abs() < 1e-9);
+        // Rays at the receptive-field centres s·k; the reference's linspace ends on W − 1.
+        assert!((f.u[95] - 1520.0).abs() < 1e-9 && (f.v[53] - 848.0).abs() < 1e-9);
+        let r = Frustum::new(&FrustumConfig::default(), Convention::Reference).unwrap();
+        assert!((r.u[95] - 1535.0).abs() < 1e-9 && (r.v[53] - 863.0).abs() < 1e-9);
+        assert_eq!(f.nearest_ray(1527.9, 7.9), (0, 95));
+        assert_eq!(f.nearest_ray(24.1, -3.0), (0, 2));
+        assert_eq!(r.nearest_ray(1535.0, 863.0), (53, 95));
+        assert_eq!(r.nearest_ray(16.16, 16.3), (1, 1));
+        // The paper's bins on the reference's rays.
+        let l = Frustum::new(&FrustumConfig::default(), Convention::Paper).unwrap();
+        assert!((l.u[95] - 1535.0).abs() < 1e-9 && l.depth == f.depth);
         // The dynamic partition: steps grow monotonically (α > 1).
         let steps: Vec<f64> = f.height.windows(2).map(|w| w[1] - w[0]).collect();
         assert!(steps.windows(2).all(|s| s[1] > s[0]));

@@ -229,10 +229,13 @@ impl SampleLoader {
             true,
             &mut aug_rng(epoch_seed, i as u64, RngStream::Ida),
         );
-        let bda = self
+        let mut bda = self
             .aug
             .bda
             .sample(true, &mut aug_rng(epoch_seed, i as u64, RngStream::Bda));
+        if self.aug.mirror && ida.flip {
+            bda = bda.mirrored();
+        }
         Ok((s, SampleAugmentation { ida, bda }))
     }
 }
@@ -331,7 +334,12 @@ impl BatchLoader for SampleLoader {
     }
 }
 
-/// The `result2kitti` export of a benchmark (class map and score threshold).
+/// The `result2kitti` export of a benchmark (class map and score threshold). `rotation_y`:
+/// the reference's `π/2 − yaw` belongs to its own box convention (`reference_dx_w`); with the
+/// physical convention the yaw is the heading itself, and the label converter's
+/// `−π/2 − yaw` gives it the angle the benchmark's labels hold (`π/2 − yaw` turned every
+/// detection around: no AP was lost, as IoU ignores it and AOS reads alpha, but every
+/// `rotation_y` pointed backwards).
 pub fn kitti_export(protocol: Protocol, cfg: &DetectorConfig) -> KittiExport {
     let base = match protocol {
         Protocol::Rope3d => KittiExport::rope3d(),
@@ -339,6 +347,12 @@ pub fn kitti_export(protocol: Protocol, cfg: &DetectorConfig) -> KittiExport {
     };
     KittiExport {
         score_threshold: cfg.decode.kitti_score_threshold,
+        ry: match cfg.box_convention {
+            cobev_model::config::BoxConvention::Physical => {
+                cobev_data::dair::RyConvention::LabelConverter
+            }
+            cobev_model::config::BoxConvention::ReferenceDxW => base.ry,
+        },
         ..base
     }
 }
@@ -417,6 +431,61 @@ impl Predictor for DetectorPredictor<'_> {
 #[cfg(test)]
 mod memory_tests {
     use super::*;
+
+    #[test]
+    fn physical_boxes_are_exported_with_the_ground_truths_heading() {
+        // A detection equal to a DAIR-V2X-I object must get the rotation_y (and alpha) the
+        // benchmark's ground-truth converter writes for that object.
+        use cobev_data::dair::{objects_to_kitti, DairObject, KittiConversion};
+        use cobev_data::frames::{rigid, rot_y, rot_z, wrap_angle, CameraCalib, EgoBox, Vec3};
+        use cobev_model::decode::{to_kitti, Detection};
+        let r0 = nalgebra::Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
+        let calib = CameraCalib {
+            k: nalgebra::Matrix3::new(500.0, 0.0, 320.0, 0.0, 500.0, 180.0, 0.0, 0.0, 1.0),
+            cam2ego: rigid(&(rot_z(0.05) * rot_y(0.2) * r0), &Vec3::new(0.2, -0.3, 7.0)),
+            image_size: (640, 360),
+        };
+        let cfg = DetectorConfig::default();
+        let names = cfg.head.class_names();
+        let car = names.iter().position(|c| c == "car").unwrap();
+        for yaw in [-2.5, -0.7, 0.4, 1.6, 3.0] {
+            let b = EgoBox {
+                center: Vec3::new(30.0, -2.0, 0.8),
+                l: 4.5,
+                w: 1.9,
+                h: 1.6,
+                yaw,
+            };
+            let gt = objects_to_kitti(
+                &[DairObject::from_ego_box(
+                    "car",
+                    &b,
+                    [0.0, 0.0, 10.0, 10.0],
+                    0.0,
+                )],
+                &calib.ego2cam(),
+                &KittiConversion::default(),
+            );
+            let det = Detection {
+                ego_box: b,
+                score: 0.9,
+                label: car,
+                task: 0,
+                velocity: None,
+            };
+            let export = kitti_export(Protocol::DairV2xI, &cfg);
+            let pred = to_kitti(&[det], &names, &calib, &export);
+            let (p, g) = (&pred[0], &gt[0]);
+            assert!(
+                wrap_angle(p.rotation_y - g.rotation_y).abs() < 1e-4,
+                "{yaw}: {p:?} {g:?}"
+            );
+            assert!(
+                wrap_angle(p.alpha - g.alpha).abs() < 1e-4,
+                "{yaw}: {p:?} {g:?}"
+            );
+        }
+    }
 
     #[test]
     fn work_that_does_not_fit_is_refused_with_both_figures() {

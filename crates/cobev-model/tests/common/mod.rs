@@ -83,6 +83,7 @@ pub fn fixture_configs(
             count: hn as usize,
             alpha: 1.5,
         },
+        rays: None,
     };
     let grid = cobev_model::config::GridConfig {
         x_bound: arr3(&c["x_bound"]),
