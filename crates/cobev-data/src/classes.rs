@@ -45,6 +45,17 @@ fn build(name: &str, groups: &[(&str, &[&str])]) -> ClassMap {
     }
 }
 
+/// The raw DAIR types `gen_info_dair` trains as `bicycle`.
+const DAIR_TRAIN_BICYCLE: &[&str] = &[
+    "cyclist",
+    "bicycle",
+    "tricyclist",
+    "motorcycle",
+    "motorcyclist",
+    "barrowlist",
+    "barrow",
+];
+
 impl ClassMap {
     /// Target name for a raw type, or `None` if the map drops it.
     pub fn get(&self, raw: &str) -> Option<&str> {
@@ -96,18 +107,7 @@ impl ClassMap {
                     ("car", &["car", "van"]),
                     ("truck", &["truck"]),
                     ("bus", &["bus"]),
-                    (
-                        "bicycle",
-                        &[
-                            "cyclist",
-                            "bicycle",
-                            "tricyclist",
-                            "motorcycle",
-                            "motorcyclist",
-                            "barrowlist",
-                            "barrow",
-                        ],
-                    ),
+                    ("bicycle", DAIR_TRAIN_BICYCLE),
                     ("pedestrian", &["pedestrian"]),
                     ("traffic_cone", &["traffic_cone", "trafficcone"]),
                 ],
@@ -118,18 +118,7 @@ impl ClassMap {
                 name,
                 &[
                     ("car", &["car", "van", "truck", "bus"]),
-                    (
-                        "bicycle",
-                        &[
-                            "cyclist",
-                            "bicycle",
-                            "tricyclist",
-                            "motorcycle",
-                            "motorcyclist",
-                            "barrowlist",
-                            "barrow",
-                        ],
-                    ),
+                    ("bicycle", DAIR_TRAIN_BICYCLE),
                     ("pedestrian", &["pedestrian"]),
                     ("traffic_cone", &["traffic_cone", "trafficcone"]),
                 ],
