@@ -1,9 +1,9 @@
-//! The shipped starting checkpoint (`assets/demo-checkpoint`, the CPU config trained by
-//! `scripts/learning_benchmark.sh` on a synthetic set of seed 2026) detects cars on frames it
+//! The shipped starting checkpoint (`assets/demo-checkpoint`, the CPU config trained by the
+//! 30-minute recipe on a synthetic set of seed 2026) detects cars and pedestrians on frames it
 //! has never seen, from cameras it has never seen: a set generated here with another seed.
-//! Near cars (ego x within 35 m, at least 25 px tall, at most partly occluded — the DAIR
-//! "moderate" kind) count as found when a Car detection scoring at least 0.3 has its BEV centre
-//! within 1.5 m.
+//! Near cars and pedestrians (ego x within 35 m, at least 25 px tall, at most partly occluded —
+//! the DAIR "moderate" kind) count as found when a detection of their class scoring at least
+//! 0.3 has its BEV centre within 1.5 m (cars) or 1 m (pedestrians).
 
 use std::path::PathBuf;
 
@@ -15,13 +15,18 @@ use cobev_model::config::DetectorConfig;
 use cobev_synth::config::SynthConfig;
 
 const MIN_SCORE: f32 = 0.3;
+/// The fractions of near cars and pedestrians the checkpoint must find. When it was shipped it
+/// found 25 of 30 cars and 8 of 9 pedestrians (the checkpoint before it: 60 % of the cars was
+/// the bar, pedestrians were not checked).
+const CAR_FRACTION: f64 = 0.7;
+const PED_FRACTION: f64 = 0.5;
 
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
 #[test]
-fn shipped_checkpoint_finds_most_near_cars_on_new_cameras() {
+fn shipped_checkpoint_finds_most_near_cars_and_pedestrians_on_new_cameras() {
     let cfg = DetectorConfig::from_json_file(repo().join("configs/cpu_r18.json")).unwrap();
     let ckpt = repo().join("assets/demo-checkpoint");
     let (_vm, det, _) = cobev_pipeline::model::from_checkpoint(&ckpt, &cfg).unwrap();
@@ -38,13 +43,11 @@ fn shipped_checkpoint_finds_most_near_cars_on_new_cameras() {
     let ds = DairDataset::open(dir.path()).unwrap();
     let opts = SampleOptions::with_map(ClassMap::preset("dair-train").unwrap());
     let src = Source::Dair(ds.clone());
-    let car = cfg
-        .head
-        .class_names()
-        .iter()
-        .position(|c| c == "car")
-        .unwrap();
-    let (mut near, mut found, mut dets_total) = (0, 0, 0);
+    let names = cfg.head.class_names();
+    let label = |name: &str| names.iter().position(|c| c == name).unwrap();
+    let (car, ped) = (label("car"), label("pedestrian"));
+    // [car, pedestrian]: near objects, and those found.
+    let (mut near, mut found, mut dets_total) = ([0usize; 2], [0usize; 2], 0);
     for id in ds.ids() {
         let s = src.load(id, &opts).unwrap();
         let aug = SampleAugmentation::test_time(s.image.dimensions(), &cfg);
@@ -61,29 +64,48 @@ fn shipped_checkpoint_finds_most_near_cars_on_new_cameras() {
         for o in &s.objects {
             let Some(b) = o.ego_box else { continue };
             let tall = o.bbox[3] - o.bbox[1] >= 25.0;
-            if o.class_raw != "Car" || b.center.x > 35.0 || !tall || o.occluded > 1 {
+            // (kind, its label, how close the centre must be)
+            let (k, want, radius) = match o.class_raw.as_str() {
+                "Car" => (0, car, 1.5),
+                "Pedestrian" => (1, ped, 1.0),
+                _ => continue,
+            };
+            if b.center.x > 35.0 || !tall || o.occluded > 1 {
                 continue;
             }
-            near += 1;
+            near[k] += 1;
             let hit = dets.iter().any(|d| {
                 let c = d.ego_box.center;
-                d.label == car
+                d.label == want
                     && d.score >= MIN_SCORE
-                    && ((c.x - b.center.x).powi(2) + (c.y - b.center.y).powi(2)).sqrt() < 1.5
+                    && ((c.x - b.center.x).powi(2) + (c.y - b.center.y).powi(2)).sqrt() < radius
             });
-            found += hit as usize;
+            found[k] += hit as usize;
         }
     }
-    println!("near cars found: {found}/{near} ({dets_total} detections scoring ≥ {MIN_SCORE} in 12 frames)");
+    println!(
+        "near cars found: {}/{}, near pedestrians found: {}/{} ({dets_total} detections scoring ≥ {MIN_SCORE} in 12 frames)",
+        found[0], near[0], found[1], near[1]
+    );
     assert!(
-        near >= 15,
-        "too few near cars ({near}) for the test to mean anything"
+        near[0] >= 15 && near[1] >= 8,
+        "too few near cars ({}) or pedestrians ({}) for the test to mean anything",
+        near[0],
+        near[1]
     );
     // Not found by flooding the frames with boxes: about as many confident detections as
     // objects (a frame holds some 30 labelled objects).
     assert!(dets_total <= 12 * 60, "{dets_total} detections");
     assert!(
-        found as f64 >= 0.6 * near as f64,
-        "the shipped checkpoint found {found} of {near} near cars"
+        found[0] as f64 >= CAR_FRACTION * near[0] as f64,
+        "the shipped checkpoint found {} of {} near cars",
+        found[0],
+        near[0]
+    );
+    assert!(
+        found[1] as f64 >= PED_FRACTION * near[1] as f64,
+        "the shipped checkpoint found {} of {} near pedestrians",
+        found[1],
+        near[1]
     );
 }
