@@ -26,13 +26,11 @@ fn fields(o: &KittiObject) -> [f64; 8] {
 }
 
 fn field_diff(i: usize, a: f64, b: f64) -> f64 {
-    let d = (a - b).abs();
     if FIELDS[i] == "rotation_y" {
         // ±π is one heading.
-        let t = std::f64::consts::TAU;
-        d.rem_euclid(t).min(t - d.rem_euclid(t))
+        cobev_data::frames::wrap_angle(a - b).abs()
     } else {
-        d
+        (a - b).abs()
     }
 }
 

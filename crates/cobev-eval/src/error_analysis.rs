@@ -35,6 +35,7 @@ use crate::error::{EvalError, Result};
 use crate::evaluate::evaluate;
 use crate::kitti_ap::ClassNames;
 use crate::labels::FrameLabels;
+use cobev_data::frames::wrap_angle;
 use cobev_data::kitti::KittiObject;
 
 /// The substitutions, in the order of the report.
@@ -169,16 +170,6 @@ fn horizontal(o: &KittiObject) -> (f64, f64) {
 fn range_of(o: &KittiObject) -> f64 {
     let (x, z) = horizontal(o);
     (x * x + z * z).sqrt()
-}
-
-fn wrap_pi(a: f64) -> f64 {
-    let t = std::f64::consts::TAU;
-    let r = (a + std::f64::consts::PI).rem_euclid(t) - std::f64::consts::PI;
-    if r <= -std::f64::consts::PI {
-        r + t
-    } else {
-        r
-    }
 }
 
 /// The matched GT index of every prediction of one frame (`None`: unmatched).
@@ -471,9 +462,9 @@ pub fn error_analysis(
             let (px, pz) = horizontal(p);
             let (gx, gz) = horizontal(g);
             a.lateral
-                .push(wrap_pi(px.atan2(pz) - gx.atan2(gz)).abs() * gr);
+                .push(wrap_angle(px.atan2(pz) - gx.atan2(gz)).abs() * gr);
             a.elevation.push((p.location[1] - g.location[1]).abs());
-            a.yaw.push(wrap_pi(p.rotation_y - g.rotation_y).abs());
+            a.yaw.push(wrap_angle(p.rotation_y - g.rotation_y).abs());
             let vol = |o: &KittiObject| (o.h * o.w * o.l).max(1e-9);
             a.size.push((vol(p) / vol(g)).ln().abs());
         }
