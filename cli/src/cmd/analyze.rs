@@ -25,10 +25,10 @@ pub struct Args {
     pub errors: bool,
     /// --errors: a prediction matches a GT of its class within max(M + half the GT's larger
     /// footprint side, F × the GT's range) metres, M set here.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, value_parser = match_radius)]
     pub match_radius: f64,
     /// --errors: F of --match-radius.
-    #[arg(long, default_value_t = 0.15)]
+    #[arg(long, default_value_t = 0.15, value_parser = super::unit_interval)]
     pub match_fraction: f64,
     #[command(flatten)]
     pub input: InputArgs,
@@ -108,15 +108,16 @@ fn error_spec(a: &Args) -> anyhow::Result<ErrorSpec> {
         min_radius: a.match_radius,
         radius_fraction: a.match_fraction,
     };
-    spec.validate().map_err(|e| {
-        anyhow::anyhow!(
-            "{}",
-            e.to_string()
-                .replace("min_radius", "--match-radius")
-                .replace("radius_fraction", "--match-fraction")
-        )
-    })?;
+    spec.validate()?;
     Ok(spec)
+}
+
+/// `--match-radius`: the range `ErrorSpec::validate` allows, checked where the flag is read.
+fn match_radius(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if (0.0..=100.0).contains(&v) => Ok(v),
+        _ => Err(format!("{s:?}: expected 0 to 100 (metres)")),
+    }
 }
 
 fn run_errors(a: &Args) -> anyhow::Result<()> {
