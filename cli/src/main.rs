@@ -53,8 +53,8 @@ enum Command {
 }
 
 fn main() -> anyhow::Result<()> {
-    cobev_pipeline::run::configure_allocator();
-    cobev_pipeline::run::configure_candle_threads();
+    cobev_pipeline::setup::configure_allocator();
+    cobev_pipeline::setup::configure_candle_threads();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()

@@ -138,7 +138,7 @@ fn run_errors(a: &Args) -> anyhow::Result<()> {
             checkpoint: a.checkpoint[0].clone(),
             config: TrainConfig::from_file(cp)?,
         };
-        let mut eval_cfg = cobev_pipeline::run::eval_config(&inp.config)?;
+        let mut eval_cfg = cobev_pipeline::setup::eval_config(&inp.config)?;
         let sel = selection(a, &mut eval_cfg)?;
         analyze_errors_checkpoint(&inp, &a.split, &spec, Some(&sel), a.limit, &a.out, true)?
     } else {
@@ -249,7 +249,7 @@ fn run_checkpoints(a: &Args, by: BinBy) -> anyhow::Result<()> {
         });
     }
     let spec = bin_spec(a, by)?;
-    let mut eval_cfg = cobev_pipeline::run::eval_config(&inputs[0].config)?;
+    let mut eval_cfg = cobev_pipeline::setup::eval_config(&inputs[0].config)?;
     let sel = selection(a, &mut eval_cfg)?;
     let stem = match by {
         BinBy::Range => "range",

@@ -2,7 +2,8 @@ use std::path::PathBuf;
 
 use cobev_model::config::DetectorConfig;
 use cobev_pipeline::config::TrainConfig;
-use cobev_pipeline::run::{ceiling, EvalRun};
+use cobev_pipeline::run::ceiling;
+use cobev_pipeline::split_evaluation::EvalRun;
 
 /// The geometric ceiling of a detector config: ground-truth boxes snapped to what the config
 /// can represent (frustum rays, depth and height bins, the BEV grid's range), evaluated with

@@ -3,11 +3,13 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use cobev_data::dair::DairDataset;
-use cobev_data::sample::Source;
+use cobev_data::dataset::Source;
 use cobev_eval::binned::{ApSelect, BinSpec};
 use cobev_pipeline::analysis::{analyze_run, camera_heights, write_analysis};
 use cobev_pipeline::config::TrainConfig;
-use cobev_pipeline::run::{eval_checkpoint, train_config, EvalRun, TrainRun};
+use cobev_pipeline::run::{eval_checkpoint, train_config};
+use cobev_pipeline::setup::TrainRun;
+use cobev_pipeline::split_evaluation::EvalRun;
 use cobev_synth::{generate, SynthConfig, SynthSummary};
 
 use super::inspect;
@@ -201,12 +203,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             ..Default::default()
         },
     )?;
-    let h = cobev_pipeline::run::headline_json(&eval.result);
+    let h = cobev_pipeline::split_evaluation::headline_json(&eval.result);
     println!("val {} {}: {}", h["protocol"], h["headline"], h["ap"]);
 
     let overlays = step_overlays(&a.out, &cfg, &eval.frames, a.display_threshold)?;
 
-    let eval_cfg = cobev_pipeline::run::eval_config(&cfg)?;
+    let eval_cfg = cobev_pipeline::setup::eval_config(&cfg)?;
     let sel = ApSelect::headline(&eval_cfg);
     let heights = camera_heights(&cfg.data.train.open()?)?;
     let adir = a.out.join("analysis");

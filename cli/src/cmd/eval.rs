@@ -227,7 +227,7 @@ fn run_checkpoint(a: &Args, ckpt: &Path) -> anyhow::Result<()> {
         }
         None => None,
     };
-    let run = cobev_pipeline::run::EvalRun {
+    let run = cobev_pipeline::split_evaluation::EvalRun {
         split: a.model.split.clone(),
         out_dir: a.model.out.clone(),
         range,

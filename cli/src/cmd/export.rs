@@ -70,7 +70,7 @@ pub fn camera(
     }
     let cfg = cfg.with_context(|| format!("--camera {arg}: no such calib file"))?;
     for split in ["val", "train"] {
-        if let Ok(ds) = cobev_pipeline::run::open_split(cfg, split) {
+        if let Ok(ds) = cobev_pipeline::setup::open_split(cfg, split) {
             if ds.ids().iter().any(|i| i == arg) {
                 return Ok(camera_of_frame(&ds, arg)?);
             }
@@ -103,7 +103,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         Some(c) => Some(camera(c, a.image_size.as_deref(), Some(&cfg))?),
         None => None,
     };
-    let protocol = cobev_pipeline::run::eval_config(&cfg)?.protocol;
+    let protocol = cobev_pipeline::setup::eval_config(&cfg)?.protocol;
     let info = export(
         &a.checkpoint,
         &cfg.model,

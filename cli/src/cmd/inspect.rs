@@ -4,9 +4,10 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use cobev_data::classes::ClassMap;
 use cobev_data::dair::DairDataset;
+use cobev_data::dataset::Source;
 use cobev_data::kitti_layout::KittiLayout;
 use cobev_data::rope3d::Rope3dDataset;
-use cobev_data::sample::{Sample, SampleOptions, Source};
+use cobev_data::sample::{Sample, SampleOptions};
 
 /// Print a frame's calibration and objects and write a PNG of its boxes (image + BEV).
 #[derive(clap::Args)]

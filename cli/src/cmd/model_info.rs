@@ -5,9 +5,9 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
+use cobev_model::config::memory::gib;
 use cobev_model::config::DetectorConfig;
 use cobev_model::detector::module_report;
-use cobev_model::memory::gib;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -59,7 +59,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
     }
     println!("{:<46} {:>12} {:>11}", "total", total, millions(total));
-    let mem = cobev_model::memory::MemoryEstimate::of(&cfg);
+    let mem = cobev_model::config::memory::MemoryEstimate::of(&cfg);
     println!("\nactivation estimate per sample (f32, forward):");
     for (stage, bytes) in &mem.stages {
         println!("  {:<44} {:>12}", stage, gib(*bytes));

@@ -2,7 +2,8 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use cobev_pipeline::config::TrainConfig;
-use cobev_pipeline::run::{train_config, TrainRun};
+use cobev_pipeline::run::train_config;
+use cobev_pipeline::setup::TrainRun;
 
 /// Train the detector of a config (AdamW, the reference LR schedule, gradient clipping,
 /// ida/bda/camera-perturbation augmentation, periodic validation, atomic checkpoints).

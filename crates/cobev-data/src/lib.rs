@@ -8,13 +8,16 @@
 pub mod augment;
 pub mod classes;
 pub mod dair;
+pub mod dataset;
 pub mod depth_map;
 pub mod error;
 pub mod fixtures;
+pub mod footprint;
 pub mod frames;
 pub mod image_io;
 pub mod kitti;
 pub mod kitti_layout;
+pub mod params;
 pub mod pcd;
 pub mod perturb;
 pub mod policy;

@@ -2,11 +2,11 @@
 //! transforms with the matrices, seeded sampling and config validation.
 
 use cobev_data::augment::{
-    aug_rng, AugmentConfig, BdaAugConfig, BdaParams, IdaAugConfig, IdaParams, IdaRandomConfig,
-    RngStream,
+    AugmentConfig, BdaAugConfig, BdaParams, IdaAugConfig, IdaParams, IdaRandomConfig,
 };
 use cobev_data::fixtures::fixture_path;
 use cobev_data::frames::{transform_point, wrap_angle, EgoBox, Mat4, Vec3};
+use cobev_data::params::{aug_rng, RngStream};
 use image::{Rgb, RgbImage};
 use nalgebra::Vector2;
 use safetensors::{Dtype, SafeTensors};

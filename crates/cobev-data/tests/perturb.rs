@@ -2,8 +2,8 @@
 //! actual pixels), the reference's PIL-style warp does what it documents, sampling is seeded and
 //! has the paper's statistics, configs are validated.
 
-use cobev_data::augment::{aug_rng, RngStream};
 use cobev_data::frames::{rigid, rot_y, rot_z, transform_point, CameraCalib, Vec3};
+use cobev_data::params::{aug_rng, RngStream};
 use cobev_data::perturb::{CameraPerturbation, PerturbConfig, PerturbFactors, WarpMethod};
 use cobev_data::warp::apply_homography;
 use image::RgbImage;

@@ -132,8 +132,8 @@ fn dair_files_round_trip_exactly() {
 /// in parallel and through the prefetching iterator.
 #[test]
 fn dair_dataset_through_the_sample_api() {
+    use cobev_data::dataset::{Dataset, DatasetFormat, DatasetSpec};
     use cobev_data::pcd;
-    use cobev_data::sample::{Dataset, DatasetFormat, DatasetSpec};
     use std::sync::Arc;
 
     let dir = tempfile::tempdir().unwrap();
@@ -267,10 +267,10 @@ fn denorm_and_token_lists_round_trip() {
 /// reads it back: labels exactly, cameras to 1e-12, ego boxes to 1e-9.
 #[test]
 fn kitti_layout_round_trip() {
+    use cobev_data::dataset::{Dataset, DatasetFormat, DatasetSpec};
     use cobev_data::frames::CamBox;
     use cobev_data::kitti::{KittiCalib, KittiObject, Precision};
     use cobev_data::kitti_layout::{self, KittiFrame, KittiLayout};
-    use cobev_data::sample::{Dataset, DatasetFormat, DatasetSpec};
 
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path();
@@ -566,7 +566,7 @@ fn dair_frame_exports_to_a_kitti_layout() {
 
 #[test]
 fn dataset_spec_json() {
-    use cobev_data::sample::{DatasetFormat, DatasetSpec};
+    use cobev_data::dataset::{DatasetFormat, DatasetSpec};
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("spec.json");
     std::fs::write(

@@ -2,7 +2,7 @@
 
 use std::f64::consts::PI;
 
-use cobev_eval::iou::{bev_iou, intersection_area, BevBox};
+use cobev_data::footprint::{bev_iou, intersection_area, BevBox};
 use proptest::prelude::*;
 
 fn bev_box() -> impl Strategy<Value = BevBox> {

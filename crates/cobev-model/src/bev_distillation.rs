@@ -28,14 +28,15 @@
 
 use candle_core::{bail, DType, Device, Module, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use cobev_eval::iou::{bev_iou, Footprint};
+use cobev_data::footprint::{bev_iou, Footprint};
 use serde::{Deserialize, Serialize};
 
 use crate::centerpoint_head::HeadOutput;
-use crate::config::{in_range, in_range_f64, ConfigError, LossConfig};
+use crate::config::LossConfig;
 use crate::losses::DetectionLoss;
 use crate::nn::{Conv2d, Conv2dConfig, CountParams};
 use crate::targets::{box_from_code, build_targets, GtObject, TargetSpec, Targets};
+use crate::vocabulary::{in_range, in_range_f64, ConfigError};
 
 /// The `distill` section of a student config.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

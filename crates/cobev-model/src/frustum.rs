@@ -35,7 +35,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{finite, in_range, ConfigError, Convention};
+use crate::vocabulary::{finite, in_range, ConfigError, Convention};
 
 /// Uniform depth bins over `[min, max)` with spacing `step`, metres along the optical axis.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -23,45 +23,11 @@ use candle_core::{Module, ModuleT, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use cobev_ops::relu::relu;
 
-use crate::cfs::{CfsFusion, SpatialGate3d};
+use crate::cfs::{blend, CfsFusion, Encoder3d, SpatialGate3d};
 use crate::config::{FusionConfig, FusionMethod};
 use crate::nn::conv3d::Conv3d;
 use crate::nn::{BatchNorm, BatchNormConfig, CountParams};
 use crate::volume_reduction::VolumeReduce;
-
-/// `w ⊙ d + (1 − w) ⊙ h` with `w` broadcast (per channel or per voxel), as the reference writes it.
-pub fn blend(w: &Tensor, d: &Tensor, h: &Tensor) -> Result<Tensor> {
-    w.broadcast_mul(d)? + w.affine(-1.0, 1.0)?.broadcast_mul(h)?
-}
-
-/// The 7³ volume encoder of the fusers: Conv3d (no bias, `.0`) → BN3d(eps 1e-3, momentum 0.01,
-/// `.1`) → ReLU.
-#[derive(Debug, Clone)]
-pub struct Encoder3d {
-    conv: Conv3d,
-    bn: BatchNorm,
-}
-
-impl Encoder3d {
-    pub fn new(c_in: usize, c_out: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Encoder3d {
-            conv: Conv3d::cubic(c_in, c_out, 7, 1, 3, false, vb.pp("0"))?,
-            bn: BatchNorm::new(c_out, BatchNormConfig::EPS1E3_MOM001, vb.pp("1"))?,
-        })
-    }
-}
-
-impl ModuleT for Encoder3d {
-    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.bn.forward_relu_t(&x.apply(&self.conv)?, train)
-    }
-}
-
-impl CountParams for Encoder3d {
-    fn num_params(&self) -> usize {
-        self.conv.num_params() + self.bn.num_params()
-    }
-}
 
 /// `volume_reduce(D + H)`.
 #[derive(Debug, Clone)]

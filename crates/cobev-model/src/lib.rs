@@ -24,7 +24,7 @@
 //! * [`volume_reduction`]: G_fuse, the 3-D residual blocks and height-strided convs down to the
 //!   `[B, C, Y, X]` BEV map.
 //!
-//! Where the paper and the released code differ, [`config::Convention`] selects (`Paper` by
+//! Where the paper and the released code differ, [`Convention`] selects (`Paper` by
 //! default, `Reference` for parity with the PyTorch code and its trained weights).
 
 pub mod backbone;
@@ -44,13 +44,13 @@ pub mod image_norm;
 pub mod lidar_branch;
 pub mod lifting_geometry;
 pub mod losses;
-pub mod memory;
 pub mod neck;
 pub mod nn;
 pub mod param_count;
 pub mod partial_pillar_pooling;
 pub mod targets;
 pub mod teacher;
+pub mod vocabulary;
 pub mod volume_reduction;
 
-pub use config::{ConfigError, Convention};
+pub use vocabulary::{ConfigError, Convention};

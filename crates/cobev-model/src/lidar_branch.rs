@@ -32,10 +32,11 @@ use cobev_ops::conv3d::Conv3dConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::centerpoint_head::ConvModule;
-use crate::config::{in_range, in_range_f64, ConfigError, Convention, GridConfig};
+use crate::config::GridConfig;
 use crate::nn::conv3d::Conv3d;
 use crate::nn::{BatchNorm, BatchNormConfig, CountParams};
 use crate::partial_pillar_pooling::VoxelGrid;
+use crate::vocabulary::{in_range, in_range_f64, ConfigError, Convention};
 
 /// Number of features [`LidarVoxelizer`] writes per voxel.
 pub const VOXEL_FEATURES: usize = 5;

@@ -26,8 +26,8 @@ use cobev_data::frames::{rigid_inverse, rotation_part, CameraCalib, Mat4, Vec3};
 use nalgebra::{Matrix2, Matrix3, Vector2};
 use rayon::prelude::*;
 
-use crate::config::Convention;
 use crate::frustum::Frustum;
+use crate::vocabulary::Convention;
 
 /// A camera as the lifting sees it.
 #[derive(Debug, Clone, PartialEq)]

@@ -25,10 +25,11 @@ use serde::{Deserialize, Serialize};
 use crate::batch::Batch;
 use crate::bev_distillation::BevLevels;
 use crate::centerpoint_head::{ConvModule, HeadOutput};
-use crate::config::{in_range, ConfigError, Convention, GridConfig};
+use crate::config::GridConfig;
 use crate::detector::Detector;
 use crate::lidar_branch::{LidarBranchConfig, LidarEncoder, LidarVoxelizer};
 use crate::nn::CountParams;
+use crate::vocabulary::{in_range, ConfigError, Convention};
 
 /// A detector's forward pass split at the BEV map: what the teacher shares with the student and
 /// what distillation reads from both.

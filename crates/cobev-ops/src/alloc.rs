@@ -1,6 +1,6 @@
 //! Fallible buffers for the kernels' outputs: a failed allocation is an error that says how
 //! much was asked for, not the process abort `vec!` gives. (Configs are bounded before any
-//! kernel runs, `cobev_model::memory`; this catches what slips past the estimate.)
+//! kernel runs, `cobev_model::config::memory`; this catches what slips past the estimate.)
 
 use candle_core::{Error, Result};
 

@@ -6,7 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
-use cobev_data::sample::{Dataset, Source};
+use cobev_data::dataset::{Dataset, Source};
 use cobev_eval::binned::{analyze, ApSelect, BinBy, BinSpec, BinnedResult};
 use cobev_eval::{EvalConfig, FrameLabels};
 use cobev_viz::{LinePlot, Series};

@@ -410,6 +410,35 @@ pub fn load_model(dir: &Path, varmap: &VarMap) -> Result<()> {
     set_vars_strict(varmap, &tensors, &path)
 }
 
+/// Variable-name prefix of the distill adapter in a student's `VarMap`.
+pub const ADAPTER_PREFIX: &str = "distill_adapter";
+
+/// Whether a checkpoint tensor exists only for training (the distill adapter): a detector
+/// built for evaluation or export has no such variable.
+pub fn is_training_only(name: &str) -> bool {
+    name.strip_prefix(ADAPTER_PREFIX)
+        .is_some_and(|r| r.starts_with('.'))
+}
+
+/// Loads a checkpoint's detector weights into `vm`: strict both ways (every detector variable
+/// present with its shape, no unknown tensor), except that training-only tensors are skipped on
+/// both sides: the file's (a distilled student's adapter) are not loaded, and `vm`'s (a
+/// student's own adapter, when a student starts `--init-from` a checkpoint) keep their values.
+pub fn load_detector_weights(dir: &Path, vm: &VarMap) -> Result<()> {
+    let path = dir.join(MODEL_FILE);
+    let mut tensors = load_tensors(&path)?;
+    tensors.retain(|k, _| !is_training_only(k));
+    let detector = VarMap::new();
+    {
+        let all = vm.data().lock().unwrap_or_else(|p| p.into_inner());
+        let mut d = detector.data().lock().unwrap_or_else(|p| p.into_inner());
+        for (k, v) in all.iter().filter(|(k, _)| !is_training_only(k)) {
+            d.insert(k.clone(), v.clone());
+        }
+    }
+    set_vars_strict(&detector, &tensors, &path)
+}
+
 /// Sets every variable of `varmap` from `tensors` (strict both ways; see [`load_model`]).
 pub fn set_vars_strict(
     varmap: &VarMap,

@@ -29,7 +29,7 @@
 use std::path::{Path, PathBuf};
 
 use cobev_data::augment::{AugmentConfig, IdaAugConfig};
-use cobev_data::sample::DatasetSpec;
+use cobev_data::dataset::DatasetSpec;
 use cobev_data::DataError;
 use cobev_model::bev_distillation::DistillConfig;
 use cobev_model::config::DetectorConfig;

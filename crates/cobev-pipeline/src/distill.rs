@@ -23,10 +23,10 @@ use std::sync::Arc;
 
 use candle_core::{DType, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
+use cobev_data::dataset::Dataset;
 use cobev_data::kitti::KittiObject;
 use cobev_data::pcd::Point;
-use cobev_data::sample::{Dataset, DatasetSpec, Sample, SampleOptions, Source};
-use cobev_data::DataError;
+use cobev_data::sample::Sample;
 use cobev_model::batch::{Batch, SampleAugmentation};
 use cobev_model::bev_distillation::{
     distillation_loss, DistillAdapter, DistillConfig, DistillInputs,
@@ -42,38 +42,22 @@ use cobev_model::teacher::{student_levels, BevDetector, Teacher, TeacherConfig};
 use rayon::prelude::*;
 use serde_json::json;
 
-use crate::checkpoint::{self, CheckpointState};
+use crate::checkpoint::{self, CheckpointState, ADAPTER_PREFIX};
 use crate::config::TrainConfig;
 use crate::error::{PipelineError, Result};
 use crate::inference::{InferFrame, Predictor};
 use crate::init::seeded_var_builder;
 use crate::model::{build, loss_parts, DetectorPredictor, DetectorTrainee, SampleLoader};
-use crate::run::{
-    check_batch_size, check_files, configure_threads, eval_config, run_spec, train_options,
-    validate_detector, validate_with, EvalOutcome, EvalRun, TrainRun,
+use crate::setup::{
+    configure_threads, eval_config, run_spec, with_points, Lidar, TrainRun, TrainingSetup,
+};
+use crate::split_evaluation::{
+    evaluate_split, validate_detector, validate_with, EvalOutcome, EvalRun,
 };
 use crate::train::{train, BatchLoader, Losses, RunSummary, TrainModel};
 
-/// Variable-name prefix of the distill adapter in a student's `VarMap`.
-pub const ADAPTER_PREFIX: &str = "distill_adapter";
 /// The key of the teacher section inside a teacher checkpoint's model config.
 pub const TEACHER_KEY: &str = "teacher";
-
-/// Whether a checkpoint tensor exists only for training (the distill adapter): a detector
-/// built for evaluation or export has no such variable.
-pub fn is_training_only(name: &str) -> bool {
-    name.strip_prefix(ADAPTER_PREFIX)
-        .is_some_and(|r| r.starts_with('.'))
-}
-
-/// Loads a checkpoint's weights into a detector's `VarMap`: strict both ways (every variable
-/// present with its shape, no unknown tensor), except that training-only tensors are skipped.
-pub fn load_detector_weights(dir: &Path, vm: &VarMap) -> Result<()> {
-    let path = dir.join(checkpoint::MODEL_FILE);
-    let mut tensors = checkpoint::load_tensors(&path)?;
-    tensors.retain(|k, _| !is_training_only(k));
-    checkpoint::set_vars_strict(vm, &tensors, &path)
-}
 
 // ---------------------------------------------------------------------------------------------
 // Configs
@@ -245,57 +229,6 @@ impl BatchLoader for LidarLoader {
     }
 }
 
-/// A split with LiDAR loading on; its image, calibration and label files and every frame's
-/// point-cloud file must exist.
-pub fn open_lidar_split(spec: &DatasetSpec) -> Result<Arc<Dataset>> {
-    with_points(&spec.open()?)
-}
-
-/// `ds` with LiDAR loading on, after checking its files (point clouds included).
-pub fn with_points(ds: &Dataset) -> Result<Arc<Dataset>> {
-    let ds = Dataset::new(
-        ds.source().clone(),
-        ds.ids().to_vec(),
-        SampleOptions {
-            load_points: true,
-            ..ds.options().clone()
-        },
-    );
-    check_files(&ds)?;
-    let mut missing = Vec::new();
-    for id in ds.ids() {
-        let p = match ds.source() {
-            Source::Dair(d) => d.pointcloud_path(id)?,
-            Source::Kitti(d) => d.velodyne_path(id),
-            Source::Rope3d(_) => {
-                return Err(DataError::invalid(
-                    ds.source().root(),
-                    "Rope3D has no LiDAR point clouds: distillation needs DAIR-V2X-I-style \
-                     velodyne/*.pcd (or a KITTI export's velodyne/*.bin)",
-                )
-                .into())
-            }
-        };
-        if !p.is_file() {
-            missing.push(p.display().to_string());
-        }
-    }
-    if !missing.is_empty() {
-        let n = missing.len();
-        missing.truncate(10);
-        return Err(DataError::invalid(
-            ds.source().root(),
-            format!(
-                "{n} point-cloud file(s) missing (distillation reads LiDAR; `cobev synth \
-                 --lidar` writes them): {}",
-                missing.join(", ")
-            ),
-        )
-        .into());
-    }
-    Ok(Arc::new(ds))
-}
-
 // ---------------------------------------------------------------------------------------------
 // The teacher run
 // ---------------------------------------------------------------------------------------------
@@ -320,10 +253,12 @@ pub struct TeacherTrainee {
 
 impl TeacherTrainee {
     /// A teacher with seeded weights (detector, LiDAR branch and fuser on one `VarMap`).
+    /// The detector is the one [`build`] makes (its memory checked); the LiDAR branch and the
+    /// fuser join its `VarMap`, seeded by name like the detector.
     pub fn build(det: &DetectorConfig, t: &TeacherConfig, seed: u64) -> Result<(VarMap, Self)> {
-        let vm = VarMap::new();
+        let (vm, d) = build(det, seed)?;
         let vb = seeded_var_builder(&vm, seed, DType::F32, &crate::device::current());
-        let d = DetectorTrainee::new(Detector::new(det.clone(), vb.clone())?, seed);
+        let d = DetectorTrainee::new(d, seed);
         let teacher = Teacher::new(d, t, &det.grid, det.convention, vb)?;
         Ok((vm, TeacherTrainee { teacher }))
     }
@@ -400,27 +335,25 @@ pub fn train_teacher(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
             cfg.path.display()
         ))
     })?;
-    configure_threads(cfg.threads);
-    crate::run::configure_precision(cfg.train.precision)?;
-    let train_ds = open_lidar_split(&cfg.data.train)?;
-    let val_ds = match &cfg.data.val {
-        Some(v) => Some(open_lidar_split(v)?),
-        None => None,
-    };
-    let eval_cfg = eval_config(cfg)?;
-    check_batch_size(cfg, train_ds.len())?;
-    let opts = train_options(cfg, run);
     if run.init_from.is_some() {
         return Err(PipelineError::invalid(
             "--init-from is not supported for teacher runs",
         ));
     }
-    let (varmap, trainee) = TeacherTrainee::build(&cfg.model, &tcfg, opts.seed)?;
+    let setup = TrainingSetup::open(cfg, run, Lidar::TrainAndVal)?;
+    let (varmap, trainee) = TeacherTrainee::build(&cfg.model, &tcfg, setup.opts.seed)?;
     let loader = Arc::new(LidarLoader::new(
-        Arc::clone(&train_ds),
+        Arc::clone(&setup.train_ds),
         cfg.augmentation,
         cfg.model.clone(),
     ));
+    setup.init_weights(cfg, run, &varmap, &loader.inner)?;
+    let TrainingSetup {
+        val_ds,
+        eval_cfg,
+        opts,
+        ..
+    } = setup;
     let spec = run_spec(run, teacher_model_json(&cfg.model, &tcfg), cfg.raw.clone());
     let (val_limit, batch) = (cfg.data.val_limit, opts.batch_size);
     let validate = |m: &TeacherTrainee, epoch: usize, step: u64| {
@@ -469,7 +402,7 @@ pub fn eval_teacher_checkpoint(
         &teacher_model_json(&cfg.model, &tcfg),
         &crate::config::NOT_IN_WEIGHTS,
     )?;
-    let ds = with_points(&*crate::run::open_split(cfg, &run.split)?)?;
+    let ds = with_points(&*crate::setup::open_split(cfg, &run.split)?)?;
     let eval_cfg = eval_config(cfg)?;
     let p = TeacherPredictor {
         teacher: &frozen.teacher,
@@ -480,7 +413,7 @@ pub fn eval_teacher_checkpoint(
             run.batch_size.unwrap_or(cfg.train.batch_size),
         ),
     };
-    crate::run::evaluate_split(&ds, &p, &eval_cfg, run)
+    evaluate_split(&ds, &p, &eval_cfg, run)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -662,53 +595,27 @@ pub fn train_student(cfg: &TrainConfig, run: &TrainRun, teacher: &Path) -> Resul
             cfg.path.display()
         )));
     }
-    configure_threads(cfg.threads);
-    crate::run::configure_precision(cfg.train.precision)?;
+    let setup = TrainingSetup::open(cfg, run, Lidar::Train)?;
     let frozen = load_teacher(teacher)?;
     check_alignment(&cfg.model, &frozen.detector_config)?;
     tracing::info!("teacher: {}", frozen.checkpoint.display());
-    let train_ds = open_lidar_split(&cfg.data.train)?;
-    let val_ds = match &cfg.data.val {
-        Some(v) => {
-            let ds = Arc::new(v.open()?);
-            check_files(&ds)?;
-            Some(ds)
-        }
-        None => None,
-    };
-    let eval_cfg = eval_config(cfg)?;
-    check_batch_size(cfg, train_ds.len())?;
-    let opts = train_options(cfg, run);
     let dcfg = cfg.distill.clone().unwrap_or_default();
-    let (varmap, trainee) = StudentTrainee::build(&cfg.model, &dcfg, frozen.teacher, opts.seed)?;
-    if let (Some(init), false) = (&run.init_from, run.resume) {
-        let dir = checkpoint::resolve(init)?;
-        let st = checkpoint::read_state(&dir)?;
-        checkpoint::check_config_ignoring(
-            &dir,
-            &st,
-            &cfg.model_json(),
-            &crate::config::NOT_IN_WEIGHTS,
-        )?;
-        // The detector's weights; the adapter keeps its identity start.
-        let mut tensors = checkpoint::load_tensors(&dir.join(checkpoint::MODEL_FILE))?;
-        tensors.retain(|k, _| !is_training_only(k));
-        let det_vm = VarMap::new();
-        {
-            let data = varmap.data().lock().expect("varmap poisoned");
-            let mut d = det_vm.data().lock().expect("varmap poisoned");
-            for (k, v) in data.iter().filter(|(k, _)| !is_training_only(k)) {
-                d.insert(k.clone(), v.clone());
-            }
-        }
-        checkpoint::set_vars_strict(&det_vm, &tensors, &dir)?;
-        tracing::info!("initialised from {}", dir.display());
-    }
+    let (varmap, trainee) =
+        StudentTrainee::build(&cfg.model, &dcfg, frozen.teacher, setup.opts.seed)?;
     let loader = Arc::new(LidarLoader::new(
-        Arc::clone(&train_ds),
+        Arc::clone(&setup.train_ds),
         cfg.augmentation,
         cfg.model.clone(),
     ));
+    // The detector's weights (from --init-from or backbone.pretrained); the adapter keeps its
+    // identity start.
+    setup.init_weights(cfg, run, &varmap, &loader.inner)?;
+    let TrainingSetup {
+        val_ds,
+        eval_cfg,
+        opts,
+        ..
+    } = setup;
     let mut train_config = cfg.raw.clone();
     if let Some(m) = train_config.as_object_mut() {
         m.insert(

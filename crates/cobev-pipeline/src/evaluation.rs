@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use cobev_data::sample::DatasetFormat;
+use cobev_data::dataset::DatasetFormat;
 use cobev_eval::binned::DistanceMeasure;
 use cobev_eval::kitti_ap::{evaluate_ap, prepare_frames, FrameScope};
 use cobev_eval::{EvalConfig, EvalResult, FrameLabels, Protocol};

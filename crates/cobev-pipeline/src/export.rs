@@ -525,8 +525,8 @@ pub fn camera_from_kitti(path: &Path, image_size: (u32, u32)) -> Result<CameraCa
 
 /// The calibration of frame `id` of a dataset (read from its files; the image header gives the
 /// size).
-pub fn camera_of_frame(ds: &cobev_data::sample::Dataset, id: &str) -> Result<CameraCalib> {
-    use cobev_data::sample::Source;
+pub fn camera_of_frame(ds: &cobev_data::dataset::Dataset, id: &str) -> Result<CameraCalib> {
+    use cobev_data::dataset::Source;
     if !ds.ids().iter().any(|i| i == id) {
         return Err(PipelineError::invalid(format!(
             "frame `{id}` is not in the split of {}",

@@ -14,11 +14,12 @@ use std::time::Instant;
 
 use cobev_data::classes::ClassMap;
 use cobev_data::dair::KittiConversion;
+use cobev_data::dataset::{Dataset, Source};
 use cobev_data::frames::CameraCalib;
 use cobev_data::kitti::{self, KittiObject, Precision};
 use cobev_data::perturb::{CameraPerturbation, PerturbConfig, WarpMethod};
 use cobev_data::rope3d::fix_angles;
-use cobev_data::sample::{Dataset, Sample, Source};
+use cobev_data::sample::Sample;
 use cobev_eval::FrameLabels;
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
@@ -339,8 +340,8 @@ mod tests {
 
     #[test]
     fn real_rope3d_frame_ground_truth_and_rope_score() {
+        use cobev_data::dataset::{DatasetSpec, Source};
         use cobev_data::rope3d::Rope3dDataset;
-        use cobev_data::sample::{DatasetSpec, Source};
         let root = cobev_data::fixtures::fixture_path("real/rope3d-demo");
         let d = Rope3dDataset::open(&root).unwrap();
         let token = d.tokens()[0].clone();
@@ -358,7 +359,7 @@ mod tests {
         // The pipeline on that frame with an exact oracle: the Rope3D protocol's similarity
         // terms are perfect and the Rope score is computed.
         let ds = std::sync::Arc::new(
-            DatasetSpec::new(cobev_data::sample::DatasetFormat::Rope3d, &root, "all")
+            DatasetSpec::new(cobev_data::dataset::DatasetFormat::Rope3d, &root, "all")
                 .open()
                 .unwrap(),
         );

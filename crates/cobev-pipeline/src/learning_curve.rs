@@ -10,7 +10,8 @@ use serde::Serialize;
 use crate::config::TrainConfig;
 use crate::error::{PipelineError, Result};
 use crate::evaluation::headline_ap;
-use crate::run::{eval_checkpoint, EvalRun};
+use crate::run::eval_checkpoint;
+use crate::split_evaluation::EvalRun;
 
 /// One checkpoint's headline APs.
 #[derive(Debug, Clone, PartialEq, Serialize)]

@@ -21,6 +21,10 @@
 //!   student's training against a frozen teacher (docs/distillation.md).
 //! * [`model`]: the detector's seeded construction, checkpoint loading, training, loading and
 //!   inference adapters.
+//! * [`setup`]: the process settings, a config's splits (files checked first), and the one
+//!   training setup of the detector's, a teacher's and a student's runs.
+//! * [`split_evaluation`]: a predictor over a split, evaluated (training-time validation, the
+//!   body of `cobev eval`).
 //! * [`run`]: one entry point per `cobev` subcommand.
 //! * [`export`]: deployment bundles (folded BatchNorm, f32/f16 weights, fixed-camera index
 //!   tables) and running them on images.
@@ -57,6 +61,8 @@ pub mod overlay;
 pub mod robustness;
 pub mod run;
 pub mod schedule;
+pub mod setup;
+pub mod split_evaluation;
 pub mod step_bench;
 pub mod train;
 

@@ -7,9 +7,11 @@ use std::sync::{Arc, Mutex, MutexGuard};
 
 use candle_core::{DType, Device, Var};
 use candle_nn::VarMap;
-use cobev_data::augment::{aug_rng, AugmentConfig, RngStream};
+use cobev_data::augment::AugmentConfig;
+use cobev_data::dataset::Dataset;
 use cobev_data::kitti::KittiObject;
-use cobev_data::sample::{ClassList, Dataset, Sample};
+use cobev_data::params::{aug_rng, RngStream};
+use cobev_data::sample::{ClassList, Sample};
 use cobev_eval::Protocol;
 use cobev_model::batch::{Batch, SampleAugmentation};
 use cobev_model::config::DetectorConfig;
@@ -28,7 +30,7 @@ use crate::train::{BatchLoader, Losses, TrainModel};
 
 /// A detector with seeded weights (a pure function of `seed` and the parameter names).
 pub fn build(cfg: &DetectorConfig, seed: u64) -> Result<(VarMap, Detector)> {
-    let est = cobev_model::memory::MemoryEstimate::of(cfg);
+    let est = cobev_model::config::memory::MemoryEstimate::of(cfg);
     check_memory(
         est.inference(1),
         &format!("a forward pass of `{}`", cfg.name),
@@ -47,12 +49,12 @@ pub fn check_training_memory(cfg: &DetectorConfig, varmap: &VarMap, batch: usize
         .map(|t| t.elem_count())
         .sum();
     check_memory(
-        cobev_model::memory::MemoryEstimate::of(cfg).training(batch, elems),
+        cobev_model::config::memory::MemoryEstimate::of(cfg).training(batch, elems),
         &format!("a training step of batch {batch}"),
     )
 }
 
-/// Refuses work whose estimated memory (`cobev_model::memory`) exceeds what this machine has
+/// Refuses work whose estimated memory (`cobev_model::config::memory`) exceeds what this machine has
 /// available, before anything large is allocated: candle aborts on a failed allocation.
 /// `COBEV_MEMORY_CHECK=off` turns the refusal into a warning: the estimate is an upper bound
 /// (it over-states the cpu_r18 step by about 30 %), and a machine with swap, or someone
@@ -68,7 +70,7 @@ pub fn check_memory(need: u64, what: &str) -> Result<()> {
 }
 
 fn check_memory_against(need: u64, available: Option<u64>, what: &str, off: bool) -> Result<()> {
-    use cobev_model::memory::gib;
+    use cobev_model::config::memory::gib;
     match available {
         Some(avail) if need > avail && off => {
             tracing::warn!(
@@ -109,7 +111,7 @@ pub fn from_checkpoint(
     checkpoint::check_config_ignoring(&dir, &state, &model_json, &NOT_IN_WEIGHTS)?;
     let (vm, det) = build(cfg, state.seed)?;
     // A distilled student's checkpoint also holds its training-only distill adapter.
-    crate::distill::load_detector_weights(&dir, &vm)?;
+    crate::checkpoint::load_detector_weights(&dir, &vm)?;
     Ok((vm, det, state))
 }
 

@@ -91,8 +91,8 @@ pub(crate) fn seeded_batch(
     bs: usize,
     what: &str,
 ) -> Result<(VarMap, DetectorTrainee, Batch)> {
-    crate::run::configure_threads(cfg.threads);
-    let ds = Arc::new(crate::run::supervised_spec(cfg).open()?);
+    crate::setup::configure_threads(cfg.threads);
+    let ds = Arc::new(crate::setup::supervised_spec(cfg).open()?);
     if ds.len() < bs {
         return Err(PipelineError::invalid(format!(
             "{what}: the training split of {} has {} samples, fewer than a batch of {bs}",
@@ -128,7 +128,7 @@ pub fn bench_train_step(
              steps (at least 1)"
         )));
     }
-    crate::run::configure_precision(cfg.train.precision)?;
+    crate::setup::configure_precision(cfg.train.precision)?;
     let (varmap, trainee, data) = seeded_batch(cfg, bs, "train-step bench")?;
     // As `cobev model-info` counts them: BatchNorm statistics are not parameters.
     let parameters = cobev_model::detector::varmap_table(&varmap).total();

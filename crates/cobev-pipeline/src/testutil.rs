@@ -6,10 +6,10 @@ use std::path::Path;
 use std::sync::Arc;
 
 use cobev_data::dair::{write_data_info, write_splits, DairFrameFiles, DairObject, Splits};
+use cobev_data::dataset::{Dataset, DatasetFormat, DatasetSpec};
 use cobev_data::frames::{bbox_of, clip_bbox, rigid, rot_x, CameraCalib, EgoBox, Vec3};
 use cobev_data::image_io::write_rgb;
 use cobev_data::kitti::KittiObject;
-use cobev_data::sample::{Dataset, DatasetFormat, DatasetSpec};
 use image::{Rgb, RgbImage};
 use nalgebra::Matrix3;
 
@@ -90,7 +90,7 @@ pub fn open(root: &Path, split: &str) -> Arc<Dataset> {
 /// original camera (location rotated by the perturbation and scaled by 1/focal scale), so its
 /// accuracy drops under perturbation; otherwise it is exact in every condition.
 pub struct Oracle {
-    source: cobev_data::sample::Source,
+    source: cobev_data::dataset::Source,
     pub calibration_blind: bool,
 }
 
@@ -98,13 +98,13 @@ impl Oracle {
     pub fn new(root: &Path, calibration_blind: bool) -> Self {
         let d = cobev_data::dair::DairDataset::open(root).expect("fixture opens");
         Oracle {
-            source: cobev_data::sample::Source::Dair(d),
+            source: cobev_data::dataset::Source::Dair(d),
             calibration_blind,
         }
     }
 
     /// An exact oracle reading the GT of any dataset layout.
-    pub fn of(source: cobev_data::sample::Source) -> Self {
+    pub fn of(source: cobev_data::dataset::Source) -> Self {
         Oracle {
             source,
             calibration_blind: false,

@@ -12,9 +12,8 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Tensor};
 use cobev_data::fixtures::fixture_path;
-use cobev_model::config::{
-    BoxConvention, CfsVariant, Convention, DetectorConfig, FusionMethod, LiftingMode,
-};
+use cobev_model::config::{BoxConvention, CfsVariant, DetectorConfig, FusionMethod, LiftingMode};
+use cobev_model::vocabulary::Convention;
 use cobev_pipeline::checkpoint;
 use cobev_pipeline::import::reader::TorchFile;
 use cobev_pipeline::import::{import, ImportOptions, ImportReport, Source};

@@ -11,10 +11,11 @@ use std::collections::BTreeMap;
 
 use candle_core::{DType, Tensor};
 use cobev_model::config::{
-    nuscenes_tasks, BoxConvention, CfsVariant, ChannelOrder, Convention, DetectorConfig,
-    FusionMethod, LiftingMode,
+    nuscenes_tasks, BoxConvention, CfsVariant, ChannelOrder, DetectorConfig, FusionMethod,
+    LiftingMode,
 };
 use cobev_model::frustum::{DepthBins, Frustum, HeightBins};
+use cobev_model::vocabulary::Convention;
 use serde_json::Value;
 
 use super::Source;

@@ -9,98 +9,15 @@
 //! `notes/protocol.md` §5), the JSON files under `configs/` spell the reference numbers out
 //! explicitly, so a config file reads as the experiment it reproduces.
 
-use std::fmt;
 use std::path::Path;
 
 use cobev_data::DataError;
 use serde::{Deserialize, Serialize};
 
 use crate::frustum::FrustumConfig;
+use crate::vocabulary::{in_range, in_range_f64, ConfigError, Convention};
 
-// ---------------------------------------------------------------------------------------------
-// Shared vocabulary of every config section in this crate (frustum.rs and the others use it)
-// ---------------------------------------------------------------------------------------------
-
-/// A config value outside its allowed range: `field` is the dotted path of the key
-/// (`head.tasks`, `frustum.depth.step`), `allowed` says what would be accepted.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("invalid `{field}` = {value}: expected {allowed}")]
-pub struct ConfigError {
-    pub field: String,
-    pub value: String,
-    pub allowed: String,
-}
-
-impl ConfigError {
-    pub fn new(
-        field: impl Into<String>,
-        value: impl fmt::Display,
-        allowed: impl Into<String>,
-    ) -> Self {
-        ConfigError {
-            field: field.into(),
-            value: value.to_string(),
-            allowed: allowed.into(),
-        }
-    }
-
-    /// Prepends a section to the field path (`tasks` → `head.tasks`).
-    pub fn within(mut self, section: &str) -> Self {
-        self.field = format!("{section}.{}", self.field);
-        self
-    }
-
-    /// The same error as a [`DataError`] about the config file it came from.
-    pub fn in_file(self, path: impl AsRef<Path>) -> DataError {
-        DataError::invalid(path, self.to_string())
-    }
-}
-
-/// Where the paper and the reference code differ, which one a component follows. The paper is
-/// the default; the reference variant exists for parity with `tests/fixtures/reference` and
-/// weights.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum Convention {
-    #[default]
-    Paper,
-    Reference,
-}
-
-/// `v` must be finite.
-pub fn finite(field: &str, v: f64) -> Result<(), ConfigError> {
-    if v.is_finite() {
-        Ok(())
-    } else {
-        Err(ConfigError::new(field, v, "a finite number"))
-    }
-}
-
-/// `lo ≤ v ≤ hi`.
-pub fn in_range(field: &str, v: usize, lo: usize, hi: usize) -> Result<(), ConfigError> {
-    if (lo..=hi).contains(&v) {
-        Ok(())
-    } else {
-        Err(ConfigError::new(
-            field,
-            v,
-            format!("an integer in [{lo}, {hi}]"),
-        ))
-    }
-}
-
-/// `lo ≤ v ≤ hi`, finite.
-pub fn in_range_f64(field: &str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
-    if v.is_finite() && v >= lo && v <= hi {
-        Ok(())
-    } else {
-        Err(ConfigError::new(
-            field,
-            v,
-            format!("a value in [{lo}, {hi}]"),
-        ))
-    }
-}
+pub mod memory;
 
 // ---------------------------------------------------------------------------------------------
 // Enumerations
@@ -1034,8 +951,8 @@ impl DetectorConfig {
                 "1 to 8 z cells (volume reduction's three stride-2 convs must reach 1)",
             ));
         }
-        let mem = crate::memory::MemoryEstimate::of(self);
-        if mem.per_sample() > crate::memory::MAX_SAMPLE_BYTES {
+        let mem = memory::MemoryEstimate::of(self);
+        if mem.per_sample() > memory::MAX_SAMPLE_BYTES {
             let (stage, bytes) = mem.largest();
             let field = match stage {
                 "backbone" => "frustum.final_dim",
@@ -1047,12 +964,12 @@ impl DetectorConfig {
                 field,
                 format!(
                     "a forward pass of about {} per sample ({stage}: {})",
-                    crate::memory::gib(mem.per_sample()),
-                    crate::memory::gib(bytes)
+                    memory::gib(mem.per_sample()),
+                    memory::gib(bytes)
                 ),
                 format!(
                     "at most {} per sample (a smaller grid, input or width)",
-                    crate::memory::gib(crate::memory::MAX_SAMPLE_BYTES)
+                    memory::gib(memory::MAX_SAMPLE_BYTES)
                 ),
             ));
         }

@@ -1,0 +1,91 @@
+//! The shared vocabulary of every config section in this crate (the sections live beside the
+//! code they configure: `frustum.rs`, `lidar_branch.rs`, `config/`, ...): the error of a value
+//! outside its range, the range checks, and which of the paper and the reference code a
+//! component follows.
+
+use std::fmt;
+use std::path::Path;
+
+use cobev_data::DataError;
+use serde::{Deserialize, Serialize};
+
+/// A config value outside its allowed range: `field` is the dotted path of the key
+/// (`head.tasks`, `frustum.depth.step`), `allowed` says what would be accepted.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("invalid `{field}` = {value}: expected {allowed}")]
+pub struct ConfigError {
+    pub field: String,
+    pub value: String,
+    pub allowed: String,
+}
+
+impl ConfigError {
+    pub fn new(
+        field: impl Into<String>,
+        value: impl fmt::Display,
+        allowed: impl Into<String>,
+    ) -> Self {
+        ConfigError {
+            field: field.into(),
+            value: value.to_string(),
+            allowed: allowed.into(),
+        }
+    }
+
+    /// Prepends a section to the field path (`tasks` → `head.tasks`).
+    pub fn within(mut self, section: &str) -> Self {
+        self.field = format!("{section}.{}", self.field);
+        self
+    }
+
+    /// The same error as a [`DataError`] about the config file it came from.
+    pub fn in_file(self, path: impl AsRef<Path>) -> DataError {
+        DataError::invalid(path, self.to_string())
+    }
+}
+
+/// Where the paper and the reference code differ, which one a component follows. The paper is
+/// the default; the reference variant exists for parity with `tests/fixtures/reference` and
+/// weights.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Convention {
+    #[default]
+    Paper,
+    Reference,
+}
+
+/// `v` must be finite.
+pub fn finite(field: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(ConfigError::new(field, v, "a finite number"))
+    }
+}
+
+/// `lo ≤ v ≤ hi`.
+pub fn in_range(field: &str, v: usize, lo: usize, hi: usize) -> Result<(), ConfigError> {
+    if (lo..=hi).contains(&v) {
+        Ok(())
+    } else {
+        Err(ConfigError::new(
+            field,
+            v,
+            format!("an integer in [{lo}, {hi}]"),
+        ))
+    }
+}
+
+/// `lo ≤ v ≤ hi`, finite.
+pub fn in_range_f64(field: &str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v >= lo && v <= hi {
+        Ok(())
+    } else {
+        Err(ConfigError::new(
+            field,
+            v,
+            format!("a value in [{lo}, {hi}]"),
+        ))
+    }
+}
