@@ -1,7 +1,7 @@
 //! Image-space augmentation (`ida`) and BEV augmentation (`bda`) and their random sampling from
 //! validated config ranges (the seeding scheme, shared with the camera perturbation, is in
-//! [`crate::params`]). Spec: `data-specs/augmentation.md`; reference formulas:
-//! `notes/geometry.md` §2 item 2 (ida) and §5 (bda).
+//! [`crate::params`]). Spec, with the reference's
+//! formulas: `data-specs/augmentation.md`.
 //!
 //! * **ida** acts on pixel coordinates (u, v, ·, 1) of the original image and gives pixel
 //!   coordinates of the augmented image the network sees. [`IdaParams::apply_image`] resamples

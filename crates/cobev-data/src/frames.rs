@@ -1,5 +1,4 @@
-//! Frames and conversions, in one place (see `data-specs/frames.md` and
-//! the project notes `shared/notes/geometry.md`, kept outside the repository).
+//! Frames and conversions, in one place (see `data-specs/frames.md`).
 //!
 //! * **camera**: pinhole, x right, y down, z forward.
 //! * **ego** (the "virtual LiDAR" of DAIR-V2X-I, or the ground frame built from a Rope3D denorm):

@@ -1,7 +1,6 @@
 //! Camera perturbation: the paper's robustness protocol (focal scale, roll and pitch noise with an
 //! image warp that keeps pixels and calibration consistent) and the reference code's training
-//! augmentation. Spec: `data-specs/augmentation.md`; reference: `notes/geometry.md` §2 item 1 and
-//! `notes/protocol.md` §4.
+//! augmentation. Spec, with the reference's formulas: `data-specs/augmentation.md`.
 //!
 //! A perturbation changes the calibration as
 //! * K′ = K with its top-left 2×2 block multiplied by the focal scale (principal point kept);

@@ -15,7 +15,7 @@
 //! The concatenated output is [depth N_D | height N_H | context C]. [`LiftingMode`] builds only
 //! the branches it needs (depth-only: a BEVDepth-style DepthNet; height-only: a BEVHeight-style
 //! HeightNet), with the same parameter names. Softmaxes run over dim 1 with
-//! `candle_nn::ops::softmax` (`softmax_last_dim` has no gradient, notes/candle.md §1).
+//! `candle_nn::ops::softmax` (`softmax_last_dim` has no gradient in candle 0.11).
 
 use crate::backbone::BasicBlock;
 use crate::config::LiftingMode;

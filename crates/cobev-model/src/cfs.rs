@@ -11,13 +11,13 @@
 //!    is the volume reduction ([`crate::volume_reduction`]).
 //!
 //! Shared by both variants, following the released code where the paper is silent
-//! (notes/architecture.md §3):
+//! (`docs/paper-vs-reference.md`):
 //! * `W₁: 2C → 2C/r`, ReLU, `W₂: 2C/r → C` with bias (`ChannelGate3d.mlp.1/.3`), r = 10 by
 //!   default. The paper calls W₂ "dimension increasing"; its Eq. `cfs_f1` applies a₁ to the
 //!   C-channel volumes, which only type-checks with C outputs, so both variants use C.
 //! * Each volume first goes through a 7³ conv + BN(eps 1e-3, momentum 0.01) + ReLU encoder
 //!   (`img_enc` for depth, `pts_enc` for height). The paper does not draw them, but its "+14.1 M"
-//!   fusion parameters (notes/architecture.md §6) only add up with them.
+//!   fusion parameters (its parameter table) only add up with them.
 //!
 //! Parameter names are the reference's: `img_enc.0.weight`, `cbam3d_fusion.ChannelGate3d.mlp.1.weight`,
 //! `cbam3d_fusion.SpatialGate3d.spatial.conv.weight`, `cbam3d_fusion.SpatialGate3d.spatial.bn.*`,

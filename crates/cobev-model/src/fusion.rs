@@ -1,5 +1,5 @@
 //! Fusion of the depth volume D and the height volume H into the BEV map (paper Tab. "fusion"
-//! ablation; notes/architecture.md §3). Every fuser maps two `[B, C, X, Y, Z′]` volumes to one
+//! ablation; the reference's `fusion_3d.py`). Every fuser maps two `[B, C, X, Y, Z′]` volumes to one
 //! `[B, C, Y, X]` map and is chosen by [`FusionConfig::method`]:
 //!
 //! | [`FusionMethod`] | module (reference name) | what it does |

@@ -1,4 +1,5 @@
-//! The CoBEV detector (paper `shared/paper/cobev.tex`), one paper component per module.
+//! The CoBEV detector (the paper "CoBEV: Elevating Roadside 3D Object Detection with
+//! Depth and Height Complementarity"), one paper component per module.
 //!
 //! Image side (architecture.md §1–2):
 //! * [`image_norm`]: the reference's input normalisation (RGB → B, G, R, mean/std).

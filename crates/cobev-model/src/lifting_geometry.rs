@@ -14,7 +14,7 @@
 //! (`partial_pillar_pooling`), so a camera's geometry is computed once.
 //!
 //! The order of operations is the reference's (`get_geometry_depth`, `get_geometry_height`,
-//! `height2localtion`); notes/geometry.md §4. All arithmetic is f64.
+//! `height2localtion`; frames: `data-specs/frames.md`). All arithmetic is f64.
 //!
 //! Rays that never meet the plane at height h (at or above the horizon for h < H) give a
 //! negative or infinite scale. The reference has no guard and keeps those points (they land
@@ -142,7 +142,7 @@ impl LiftingCamera {
     }
 
     /// The 27-d camera vector fed to the camera-aware MLPs of the depth/height/context branches
-    /// (the reference's `mlp_input`, before its BatchNorm1d; notes/geometry.md §8):
+    /// (the reference's `mlp_input`, before its BatchNorm1d):
     /// `[fx, fy, cx, cy, ida00, ida01, ida03, ida10, ida11, ida13, bda00, bda01, bda10, bda11,
     /// bda22]` then cam→ego rows 0..3 (`r00 r01 r02 t0 r10 … t2`). K is the raw one.
     pub fn camera_vector(&self) -> [f64; 27] {

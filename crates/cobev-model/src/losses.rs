@@ -11,7 +11,7 @@
 //!
 //! The normalisers are constants (the reference takes them with `.item()`), so they carry no
 //! gradient. Everything is written with candle ops whose backward is correct in 0.11
-//! (notes/candle.md §1: sigmoid, clamp, log, powf, abs, index_select) and is gradient-checked
+//! (sigmoid, clamp, log, powf, abs, index_select) and is gradient-checked
 //! in f64 in the tests.
 
 use candle_core::{bail, DType, Result, Tensor};

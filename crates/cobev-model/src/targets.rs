@@ -1,6 +1,5 @@
 //! CenterPoint training targets: Gaussian heatmaps and per-object regression targets
-//! (mmdet3d `CenterHead.get_targets_single` as BEVHeight/CoBEV's head overrides it;
-//! `notes/architecture.md` §5, `notes/geometry.md` §9).
+//! (mmdet3d `CenterHead.get_targets_single` as BEVHeight/CoBEV's head overrides it).
 //!
 //! Per task and sample:
 //! * `heatmap` [n_cls, H, W]: for every box, a Gaussian of radius

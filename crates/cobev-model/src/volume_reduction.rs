@@ -2,8 +2,8 @@
 //! stride 2 along the height axis squeeze a fused `[B, C, X, Y, Z′]` volume into the 2-D BEV map
 //! `[B, C_out, Y, X]` (row = y, column = x, as the head indexes it: y·nx + x).
 //!
-//! The reference's `volume_reduce` / `volume_reduce_light` (`fusion_3d.py`,
-//! notes/architecture.md §3), parameter names included (`model.0.conv1.weight`,
+//! The reference's `volume_reduce` / `volume_reduce_light` (`fusion_3d.py`),
+//! parameter names included (`model.0.conv1.weight`,
 //! `model.1.0.bias`, `model.1.1.running_var`, …):
 //! `BB3d(C) → C3(C→2C) → BB3d(2C) → C3(2C→4C) → BB3d(4C) → C3(4C→C_out)`; the light variant
 //! (CatFuser) keeps C in the first strided conv: `C → C → 2C → C_out`. Each C3 is a 3³ conv with

@@ -2,7 +2,7 @@
 //! hand-written backward passes.
 //!
 //! Stock candle 0.11 runs a CPU conv2d at 12–25 GFLOP/s, its grad-input through a direct loop
-//! kernel with no GEMM, and grouped convs as one conv per group (notes/candle.md §5). Here the
+//! kernel with no GEMM, and grouped convs as one conv per group. Here the
 //! forward, the grad-input and the grad-weight are all im2col/col2im in cache-sized tiles plus a
 //! single-threaded AVX-512 GEMM per core ([`gemm`]), grouped convs are batched GEMMs, and the
 //! kernels are generic over f32 (training) and f64 (gradient checks). See `kernels.rs` for the
@@ -332,7 +332,7 @@ pub fn conv2d_fast(
 }
 
 /// Stock candle's conv2d, made safe to differentiate and given per-axis parameters:
-/// - candle's backward takes the stride remainder of H for W too and fails (notes/candle.md §1)
+/// - candle's backward takes the stride remainder of H for W too and fails
 ///   unless both agree, so the smaller remainder's axis gets extra zero rows/columns at its far
 ///   end, which changes neither the output nor the gradient;
 /// - unequal paddings are applied by hand; unequal strides run at stride 1 and subsample;
@@ -554,7 +554,7 @@ fn weight_shape(g: &Geom) -> Shape {
 }
 
 /// Per-channel sum of `[N, C, H, W]` (the bias gradient), over the last axis first (candle's
-/// reductions over a non-last axis are slow, notes/candle.md §5).
+/// reductions over a non-last axis are slow).
 fn channel_sum(t: &Tensor) -> Result<Tensor> {
     let (n, c, h, w) = t.dims4()?;
     t.contiguous()?.reshape((n, c, h * w))?.sum(2)?.sum(0)

@@ -2,7 +2,7 @@
 //! `deform_conv2d(x, offset, weight, mask=None)` compute it, as a candle custom op with forward
 //! and backward on the CPU.
 //!
-//! Semantics (notes/architecture.md §2, fixtures/README.md §4):
+//! Semantics (`tests/fixtures/README.md` §4):
 //! - `x` [B, C_in, H, W], `offset` [B, 2·dg·kh·kw, H_out, W_out], `weight` [C_out, C_in/groups,
 //!   kh, kw]; no bias (add it outside).
 //! - Offset channel `(g·K + k)·2` is Δy and `+1` is Δx of tap `k = i·kw + j` for deform group `g`.

@@ -1,6 +1,6 @@
 //! Finite-difference gradient checker for candle graphs (custom ops and compositions alike).
 //!
-//! The check follows `notes/candle.md`: everything runs in f64, the scalar under test is
+//! The check: everything runs in f64, the scalar under test is
 //! `loss = Σ f(x) · R` with a fixed random cotangent `R` (so every output element matters, with
 //! a different weight), and the analytic gradients from `loss.backward()` are compared with
 //! central differences `(loss(x + ε e_k) − loss(x − ε e_k)) / 2ε`.
@@ -376,7 +376,7 @@ mod tests {
     }
 
     /// The checker must catch a wrong gradient: candle 0.11's max_pool2d scales its gradient by
-    /// 1/(k·k) (notes/candle.md §1).
+    /// 1/(k·k).
     #[test]
     fn detects_a_wrong_backward() {
         let dev = Device::Cpu;

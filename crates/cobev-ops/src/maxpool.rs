@@ -2,7 +2,7 @@
 //! `ceil_mode=False`, dilation 1), as a candle custom op.
 //!
 //! candle 0.11's own `max_pool2d` has no padding argument, scales its gradient by 1/(k·k) when
-//! kernel == stride, and refuses a backward when kernel != stride (notes/candle.md §1), so the
+//! kernel == stride, and refuses a backward when kernel != stride, so the
 //! ResNet stem pool (3×3, stride 2, padding 1) needs this op.
 //!
 //! Semantics as PyTorch's CPU kernel: padding is −∞; the window is scanned row-major and the first

@@ -2,7 +2,7 @@
 //! definitions, forward and both gradients (and the bias gradient), in f32 and f64, on shapes
 //! covering stride 1/2, padding 0/1/3 (and ASPP's padding = dilation), dilation 1/6/12/18,
 //! groups 1/4, kernels 1/3/7, odd and even sizes, including the stride-2 shapes on which stock
-//! candle's backward fails (notes/candle.md §1). Also: the f64 finite-difference gradient check,
+//! candle's backward fails. Also: the f64 finite-difference gradient check,
 //! the stock-candle fallback path, and the backend switch.
 
 use candle_core::{DType, Device, Result, Tensor, Var};

@@ -5,8 +5,8 @@
 //! lifting), every file is checked by [`DetectorConfig::validate`] when it is loaded, and a bad
 //! value gets a [`ConfigError`] naming the dotted field path and the allowed range.
 //!
-//! Where the reference configs differ from the paper (`notes/geometry.md` §7,
-//! `notes/protocol.md` §5), the JSON files under `configs/` spell the reference numbers out
+//! Where the reference configs differ from the paper (see
+//! `docs/paper-vs-reference.md`), the JSON files under `configs/` spell the reference numbers out
 //! explicitly, so a config file reads as the experiment it reproduces.
 
 use std::path::Path;

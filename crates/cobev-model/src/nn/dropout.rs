@@ -1,7 +1,7 @@
 //! `nn.Dropout(p)` with a seeded mask.
 //!
 //! candle's `Dropout` draws its mask from the device RNG, which cannot be seeded on the CPU
-//! (notes/candle.md §4), so training would not be reproducible. This one draws from its own
+//! (candle 0.11), so training would not be reproducible. This one draws from its own
 //! ChaCha stream: the k-th training forward of a module built with seed s always uses the same
 //! mask. Train mode keeps each element with probability 1 − p and scales it by 1/(1 − p); eval
 //! mode is the identity.

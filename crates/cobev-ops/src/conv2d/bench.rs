@@ -1,5 +1,5 @@
 //! Side-by-side timing of stock candle's convolutions against this module's, on the conv
-//! shapes of the DAIR-V2X-I ResNet-50 configuration at 864×1536 (notes/architecture.md §0–5).
+//! shapes of the DAIR-V2X-I ResNet-50 configuration at 864×1536.
 //! Used by `cobev bench`; the figures go to docs/performance.md. Nothing here asserts a time.
 //!
 //! Each repetition runs candle and the fast op back to back on the same tensors (fwd, then
@@ -120,8 +120,8 @@ impl ConvShape {
     }
 }
 
-/// Every conv shape of the DAIR-V2X-I R50 model at an 864×1536 input with a 128×128 BEV grid
-/// (notes/architecture.md): ResNet-50, image SECONDFPN, DepthHeightNet (both branches), BEV
+/// Every conv shape of the DAIR-V2X-I R50 model at an 864×1536 input with a 128×128 BEV grid:
+/// ResNet-50, image SECONDFPN, DepthHeightNet (both branches), BEV
 /// ResNet-18×160, BEV SECONDFPN, CenterHead. The DCN's grouped GEMM is represented by the
 /// plain grouped conv of the same shape; the SE 1×1 convs on 1×1 maps and the Conv3d volume
 /// layers are left out (negligible / not conv2d-shaped).

@@ -4,8 +4,7 @@
 
 use std::process::Command;
 
-mod common;
-use common::*;
+use crate::common::*;
 
 #[test]
 fn bench_prints_and_writes_the_table() {

@@ -6,8 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
-mod common;
-use common::*;
+use crate::common::*;
 
 fn input(name: &str) -> PathBuf {
     cobev_data::fixtures::fixture_path(format!("import/{name}"))

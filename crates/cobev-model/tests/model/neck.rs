@@ -2,14 +2,12 @@
 //! (architecture.md §6), output shapes and channel order of the concatenation, parameter names,
 //! and an f64 finite-difference check through strided convs and transposed convs.
 
-mod module_gradcheck;
-
+use crate::module_gradcheck::{assert_all_touched, check_module};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use cobev_model::neck::{SecondFpn, SecondFpnConfig};
 use cobev_model::nn::{BatchNormConfig, CountParams};
 use cobev_ops::gradcheck::seeded_randn;
-use module_gradcheck::{assert_all_touched, check_module};
 
 #[test]
 fn image_and_bev_neck_parameter_counts() {

@@ -2,8 +2,7 @@
 
 use cobev_data::fixtures::fixture_path;
 
-mod common;
-use common::*;
+use crate::common::*;
 
 #[test]
 fn eval_prints_the_reference_table_and_writes_json() {

@@ -4,8 +4,7 @@
 
 use std::process::Command;
 
-mod common;
-use common::*;
+use crate::common::*;
 
 #[test]
 fn device_check_on_the_cpu_runs_every_op_and_a_training_step_through_the_generic_paths() {

@@ -3,17 +3,14 @@
 //! against architecture.md §6, `frozen_stages` / `norm_eval` semantics, and f64
 //! finite-difference checks of whole tiny ResNets (basic and bottleneck blocks).
 
-mod common;
-mod module_gradcheck;
-
+use crate::common::{fixture, get, load, max_abs_diff, max_rel_diff};
+use crate::module_gradcheck::{assert_all_touched, check_module};
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use cobev_model::backbone::{ResNet, ResNetConfig};
 use cobev_model::nn::weights::{load_safetensors, LoadOptions, WeightsError};
 use cobev_model::nn::CountParams;
 use cobev_ops::gradcheck::seeded_randn;
-use common::{fixture, get, load, max_abs_diff, max_rel_diff};
-use module_gradcheck::{assert_all_touched, check_module};
 
 /// torchvision resnet18 truncated after layer2, as the fixture stores it.
 fn resnet18_two_stages() -> ResNetConfig {

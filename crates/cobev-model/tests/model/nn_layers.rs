@@ -1,10 +1,9 @@
 //! The building blocks of `cobev_model::nn` and the small layers of the lifting network:
 //! finite-difference gradient checks in f64 for every layer type (candle 0.11 has silent
-//! gradient bugs, notes/candle.md §1), PyTorch semantics of BatchNorm's statistics, seeded
+//! gradient bugs), PyTorch semantics of BatchNorm's statistics, seeded
 //! dropout, and the weights loader's error reports.
 
-mod module_gradcheck;
-
+use crate::module_gradcheck::{assert_all_touched, check_module};
 use candle_core::{DType, Device, Module, ModuleT, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use cobev_model::camera_aware_hybrid_lifting::{Aspp, Mlp, SeLayer};
@@ -14,7 +13,6 @@ use cobev_model::nn::{
     CountParams, DeformConv2dPack, Dropout,
 };
 use cobev_ops::gradcheck::{check_gradients, seeded_randn, GradCheckConfig};
-use module_gradcheck::{assert_all_touched, check_module};
 use std::collections::HashMap;
 
 fn randn(shape: &[usize], seed: u64) -> Tensor {

@@ -19,9 +19,7 @@ use cobev_pipeline::import::reader::TorchFile;
 use cobev_pipeline::import::{import, ImportOptions, ImportReport, Source};
 
 // The model crate's fixture helpers (loading, lookup, the parity tests' relative error).
-#[path = "../../cobev-model/tests/common/mod.rs"]
-mod common;
-use common::{f64s, get, load as reference, max_rel_diff as rel_diff};
+use crate::common::{f64s, get, load as reference, max_rel_diff as rel_diff};
 
 const TOL: f64 = 1e-4;
 

@@ -4,8 +4,7 @@
 //! wired: the shared context feeding both lifting branches, the per-sample pooling plans, the
 //! fuser's [B, C, Y, X] output, the BEV map feeding both the trunk and the neck, the loss.
 
-mod module_gradcheck;
-
+use crate::module_gradcheck::{assert_all_touched, check_module_params};
 use candle_core::{Device, Tensor};
 use cobev_data::augment::{BdaParams, IdaParams};
 use cobev_data::frames::{rigid, rot_y, rot_z, CameraCalib, EgoBox, Vec3};
@@ -15,7 +14,6 @@ use cobev_model::detector::Detector;
 use cobev_model::lifting_geometry::LiftingCamera;
 use cobev_model::targets::GtObject;
 use cobev_ops::gradcheck::seeded_uniform;
-use module_gradcheck::{assert_all_touched, check_module_params};
 use nalgebra::Matrix3;
 
 fn micro(mode: LiftingMode) -> DetectorConfig {

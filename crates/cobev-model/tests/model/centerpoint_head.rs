@@ -1,15 +1,13 @@
 //! The CenterPoint head: parameter count and names against mmdet3d (architecture.md §5, §6),
 //! initialisation, output shapes, and a finite-difference gradient check of every layer.
 
-mod module_gradcheck;
-
+use crate::module_gradcheck::{assert_all_touched, check_module};
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use cobev_model::centerpoint_head::{CenterPointHead, HeadOutput};
 use cobev_model::config::HeadConfig;
 use cobev_model::nn::CountParams;
 use cobev_ops::gradcheck::seeded_randn;
-use module_gradcheck::{assert_all_touched, check_module};
 
 fn var_shapes(vm: &VarMap) -> std::collections::BTreeMap<String, Vec<usize>> {
     vm.data()

@@ -4,15 +4,13 @@
 //! transposed-conv upsampling of the neck, and the fan-out of the BEV input into both the trunk
 //! and the neck).
 
-mod module_gradcheck;
-
+use crate::module_gradcheck::{assert_all_touched, check_module};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use cobev_model::bev_encoder::BevEncoder;
 use cobev_model::config::BevEncoderConfig;
 use cobev_model::nn::CountParams;
 use cobev_ops::gradcheck::seeded_randn;
-use module_gradcheck::{assert_all_touched, check_module};
 
 #[test]
 fn reference_encoder_parameter_counts_and_names() {

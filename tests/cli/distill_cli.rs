@@ -8,8 +8,7 @@
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
-mod common;
-use common::*;
+use crate::common::*;
 
 fn tensor_names(p: &Path) -> BTreeSet<String> {
     candle_core::safetensors::load(p, &candle_core::Device::Cpu)

@@ -10,8 +10,7 @@ use std::path::Path;
 use cobev_data::{dair, kitti, pcd, rope3d};
 use proptest::prelude::*;
 
-mod fuzz_budget;
-use fuzz_budget::Budget;
+use crate::fuzz_budget::Budget;
 
 /// Runs `test` on values of `strategy` within the target's budget. By case count it is a
 /// proptest run (a panic is shrunk to a minimal input); by time (`FUZZ_SECONDS`) values are

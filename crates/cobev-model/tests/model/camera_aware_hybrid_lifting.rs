@@ -4,9 +4,8 @@
 //! parameter counts at paper scale against architecture.md §6, the lifting-mode switch, seeded
 //! dropout, and an f64 finite-difference check of a tiny net in training mode.
 
-mod common;
-mod module_gradcheck;
-
+use crate::common::{fixture, get, load, max_abs_diff, max_rel_diff};
+use crate::module_gradcheck::{assert_all_touched, check_module};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use cobev_data::frames::CameraCalib;
@@ -18,8 +17,6 @@ use cobev_model::lifting_geometry::LiftingCamera;
 use cobev_model::nn::weights::{load_safetensors, LoadOptions};
 use cobev_model::nn::CountParams;
 use cobev_ops::gradcheck::seeded_randn;
-use common::{fixture, get, load, max_abs_diff, max_rel_diff};
-use module_gradcheck::{assert_all_touched, check_module};
 use nalgebra::{Matrix3, Matrix4};
 
 fn fixture_config() -> DepthHeightNetConfig {

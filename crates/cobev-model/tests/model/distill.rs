@@ -2,8 +2,7 @@
 //! the three losses (zero when the student matches the teacher, f64 finite-difference gradients)
 //! and the LiDAR branch (voxelisation on the detector's grid, encoder gradients).
 
-mod module_gradcheck;
-
+use crate::module_gradcheck::{assert_all_touched, check_module};
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use cobev_data::frames::{EgoBox, Vec3};
@@ -20,7 +19,6 @@ use cobev_model::losses::detection_loss;
 use cobev_model::targets::{box_code, build_targets, GtObject, TargetSpec, Targets};
 use cobev_model::Convention;
 use cobev_ops::gradcheck::{check_gradients, seeded_randn, seeded_uniform, GradCheckConfig};
-use module_gradcheck::{assert_all_touched, check_module};
 
 /// A 25.6 m × 25.6 m grid of 0.8 m cells (32 × 32), two head tasks.
 fn small_cfg() -> DetectorConfig {

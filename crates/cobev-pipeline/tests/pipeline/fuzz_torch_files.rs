@@ -13,9 +13,7 @@ use cobev_data::fixtures::fixture_path;
 use cobev_pipeline::import::reader::TorchFile;
 use cobev_pipeline::import::{import, ImportOptions};
 
-#[path = "../../cobev-data/tests/fuzz_budget.rs"]
-mod fuzz_budget;
-use fuzz_budget::{Budget, Rng};
+use crate::fuzz_budget::{Budget, Rng};
 
 /// The entries of a zip archive, in order.
 fn unzip(bytes: &[u8]) -> Vec<(String, Vec<u8>)> {

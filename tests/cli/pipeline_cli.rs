@@ -6,8 +6,7 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-mod common;
-use common::*;
+use crate::common::*;
 
 /// (step, loss) of every training record of a run.
 fn trace(run: &Path) -> Vec<(u64, f64)> {

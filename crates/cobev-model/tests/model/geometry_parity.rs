@@ -3,8 +3,7 @@
 //! computed here from the *raw* calibration (DAIR JSON / Rope3D P2 + denorm) and the ida/bda
 //! parameters, never from the fixture's own matrices.
 
-mod common;
-
+use crate::common::*;
 use candle_core::Tensor;
 use cobev_data::augment::{BdaParams, IdaParams};
 use cobev_data::frames::{CameraCalib, Mat4};
@@ -13,7 +12,6 @@ use cobev_model::lifting_geometry::{lift_depth, lift_height, LiftingCamera, Lift
 use cobev_model::partial_pillar_pooling::LiftingPlanner;
 use cobev_model::Convention;
 use cobev_ops::voxel_pooling::DROPPED;
-use common::*;
 use serde_json::Value;
 
 const ROPE3D_TOKEN: &str = "148711_yz2n151d20211124air_420_1637216135_1637217683_60_obstacle";

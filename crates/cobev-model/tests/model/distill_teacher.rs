@@ -1,8 +1,7 @@
 //! The distillation teacher: the fusion layer (shapes, names, f64 gradients) and the gradient
 //! flow of distillation through a teacher and a student built around a detector.
 
-mod module_gradcheck;
-
+use crate::module_gradcheck::{assert_all_touched, check_module};
 use candle_core::Module;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
@@ -20,7 +19,6 @@ use cobev_model::targets::{build_targets, GtObject, TargetSpec};
 use cobev_model::teacher::{student_levels, BevDetector, Teacher};
 use cobev_model::teacher::{BevFuser, TeacherConfig};
 use cobev_ops::gradcheck::seeded_randn;
-use module_gradcheck::{assert_all_touched, check_module};
 
 #[test]
 fn fuser_shapes_and_names() {

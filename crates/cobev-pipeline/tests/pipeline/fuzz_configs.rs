@@ -9,9 +9,7 @@ use std::path::{Path, PathBuf};
 use cobev_model::config::DetectorConfig;
 use cobev_pipeline::config::TrainConfig;
 
-#[path = "../../cobev-data/tests/fuzz_budget.rs"]
-mod fuzz_budget;
-use fuzz_budget::{Budget, Rng};
+use crate::fuzz_budget::{Budget, Rng};
 
 const NASTY: &[&str] = &[
     "1e-300",

@@ -3,8 +3,7 @@
 //! plus one train-mode CFSFusion forward and the BatchNorm statistics it leaves behind. Every
 //! comparison is `max |ours − ref| / max |ref|` ≤ 1e-4.
 
-mod common;
-
+use crate::common::*;
 use candle_core::ModuleT;
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
@@ -14,7 +13,6 @@ use cobev_model::fusion::{Fusion, VisFuser};
 use cobev_model::nn::weights::{load_tensors, LoadOptions};
 use cobev_model::nn::CountParams;
 use cobev_model::volume_reduction::VolumeReduce;
-use common::*;
 
 const TOL: f64 = 1e-4;
 
@@ -195,7 +193,7 @@ fn volume_reduce_eval() {
     assert!(m.forward_t(&bad, false).is_err());
 }
 
-/// Parameter counts at the paper's 80 channels (notes/architecture.md §6: VisFuser 14.141 M,
+/// Parameter counts at the paper's 80 channels (the reference's counts: VisFuser 14.141 M,
 /// CFSFusion 14.076 M, of which 7³ encoders 4.391 M and volume_reduce 9.681 M).
 #[test]
 fn parameter_counts_at_paper_scale() {

@@ -10,10 +10,9 @@
 //! array (its `(bin, pixel)` flat order is unchanged by the relabelling). The kernel, the plan
 //! and the index rule under test are the production ones.
 
-mod common;
-
 use std::sync::Arc;
 
+use crate::common::*;
 use candle_core::{DType, Device, Tensor};
 use cobev_data::augment::{BdaParams, IdaParams};
 use cobev_data::frames::{rigid, rot_y, rot_z, CameraCalib, Vec3};
@@ -21,7 +20,6 @@ use cobev_model::lifting_geometry::LiftingCamera;
 use cobev_model::partial_pillar_pooling::{LiftingPlanner, VoxelGrid};
 use cobev_model::Convention;
 use cobev_ops::voxel_pooling::{voxel_pooling, PoolingPlan, DROPPED};
-use common::*;
 use nalgebra::Matrix3;
 use serde_json::Value;
 
