@@ -15,6 +15,8 @@
 //! * [`robustness`]: the paper's calibration-perturbation sweep.
 //! * [`bn_fold`]: folding eval-mode BatchNorm into the preceding convolution (export).
 //! * [`config`]: the training config file (model, data, augmentation, optimisation, eval).
+//! * [`conv_bench`]: `cobev bench`, stock candle's convolutions against the project's, per
+//!   layer and per network.
 //! * [`device`]: the compute device (`--device cpu|cuda[:N]`).
 //! * [`device_check`]: `cobev device-check`, a device against the CPU kernels (ops, a step, timings).
 //! * [`distill`]: BEV feature distillation — the LiDAR + camera teacher's training, and a
@@ -42,6 +44,7 @@ pub mod ceiling;
 pub mod checkpoint;
 pub mod clip;
 pub mod config;
+pub mod conv_bench;
 pub mod device;
 pub mod device_check;
 pub mod distill;
