@@ -6,7 +6,7 @@
 //! it was a fifth of a CPU training step (docs/performance.md). Here the backward is one pass
 //! over contiguous planes: `dx = dy · s[c]`, `ds[c] = Σ dy · x`, `dt[c] = Σ dy`.
 
-use crate::dcn::{contiguous_slice, Real};
+use crate::kernel::{contiguous_slice, Real};
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 

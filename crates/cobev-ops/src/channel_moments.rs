@@ -10,24 +10,9 @@
 //! Sums are accumulated in f64 per (n, c) plane and added in plane order, so the result does not
 //! depend on the thread count.
 
-use crate::dcn::contiguous_slice;
+use crate::kernel::{contiguous_slice, Real};
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
-
-/// f32 / f64 with conversions through f64 (the accumulator type).
-pub(crate) trait Float: Copy + Send + Sync + Into<f64> + 'static {
-    fn of(v: f64) -> Self;
-}
-impl Float for f32 {
-    fn of(v: f64) -> Self {
-        v as f32
-    }
-}
-impl Float for f64 {
-    fn of(v: f64) -> Self {
-        v
-    }
-}
 
 /// (N, C, elements per plane) of a `[N, C, …]` shape.
 fn dims(shape: &Shape) -> Result<(usize, usize, usize)> {
@@ -39,7 +24,7 @@ fn dims(shape: &Shape) -> Result<(usize, usize, usize)> {
 }
 
 /// Σ over each plane of `f(x)`, then over the planes of each channel in order.
-fn per_channel<T: Float>(
+fn per_channel<T: Real>(
     x: &[T],
     c: usize,
     plane: usize,
@@ -57,7 +42,7 @@ fn per_channel<T: Float>(
     out
 }
 
-fn moments_kernel<T: Float>(x: &[T], n: usize, c: usize, plane: usize) -> Vec<T> {
+fn moments_kernel<T: Real>(x: &[T], n: usize, c: usize, plane: usize) -> Vec<T> {
     let m = (n * plane) as f64;
     if plane == 0 || n == 0 {
         return vec![T::of(f64::NAN); 2 * c];
@@ -74,7 +59,7 @@ fn moments_kernel<T: Float>(x: &[T], n: usize, c: usize, plane: usize) -> Vec<T>
 }
 
 /// `dx` from `coef` `[3, C]` = (mean, dmean, dvar).
-fn backward_kernel<T: Float>(x: &[T], coef: &[T], n: usize, c: usize, plane: usize) -> Vec<T> {
+fn backward_kernel<T: Real>(x: &[T], coef: &[T], n: usize, c: usize, plane: usize) -> Vec<T> {
     let m = (n * plane) as f64;
     let mut dx = vec![T::of(0.0); x.len()];
     if plane == 0 {

@@ -23,6 +23,7 @@ pub mod gemm;
 mod im2col;
 mod kernels;
 
+use crate::kernel::storage_slice;
 use candle_core::backend::BackendStorage;
 use candle_core::{
     bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType,
@@ -226,19 +227,16 @@ impl std::str::FromStr for ConvBackend {
 /// 0: not decided yet (read `COBEV_CONV` on first use), 1: fast, 2: candle.
 static BACKEND: AtomicU8 = AtomicU8::new(0);
 
-/// The process-wide backend: set by [`set_conv_backend`], else `COBEV_CONV`, else `Fast`.
-/// An unknown `COBEV_CONV` value is an error (so a typo can't silently benchmark the wrong one).
-pub fn conv_backend() -> Result<ConvBackend> {
+/// The process-wide backend: set by [`set_conv_backend`], else `COBEV_CONV`, else `Fast` (an
+/// unknown value: [`crate::dispatch::env_switch`]).
+pub fn conv_backend() -> ConvBackend {
     match BACKEND.load(Ordering::Relaxed) {
-        1 => Ok(ConvBackend::Fast),
-        2 => Ok(ConvBackend::Candle),
+        1 => ConvBackend::Fast,
+        2 => ConvBackend::Candle,
         _ => {
-            let b = match std::env::var("COBEV_CONV") {
-                Ok(v) => v.parse()?,
-                Err(_) => ConvBackend::Fast,
-            };
+            let b = crate::dispatch::env_switch("COBEV_CONV", ConvBackend::Fast);
             set_conv_backend(b);
-            Ok(b)
+            b
         }
     }
 }
@@ -268,7 +266,7 @@ pub(crate) fn kernels_handle(x: &Tensor, w: &Tensor) -> bool {
 
 /// `conv2d(x, w) (+ bias)` through the process-wide backend ([`conv_backend`]).
 pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, p: &Conv2dParams) -> Result<Tensor> {
-    conv2d_with(conv_backend()?, x, w, bias, p)
+    conv2d_with(conv_backend(), x, w, bias, p)
 }
 
 /// `conv2d` through an explicit backend (`Fast` falls back to candle off CPU f32/f64).
@@ -421,7 +419,7 @@ pub fn conv_transpose2d(
     bias: Option<&Tensor>,
     p: &ConvTranspose2dParams,
 ) -> Result<Tensor> {
-    conv_transpose2d_with(conv_backend()?, x, w, bias, p)
+    conv_transpose2d_with(conv_backend(), x, w, bias, p)
 }
 
 /// `conv_transpose2d` through an explicit backend.
@@ -512,15 +510,8 @@ pub fn conv_transpose2d_candle(
 
 // ---------------------------------------------------------------------------------------------
 // Custom ops. The forward ops record their backward; the backward passes are themselves custom
-// ops applied without a backward (candle has no second-order gradients anyway).
-
-/// The contiguous slice of a storage (the wrappers make every operand contiguous).
-fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
-        None => bail!("conv: operand is not contiguous"),
-    }
-}
+// ops applied without a backward (candle has no second-order gradients anyway). The wrappers
+// make every operand contiguous.
 
 /// Runs `f` with the operands' element type (f32 or f64).
 macro_rules! dispatch {
@@ -581,8 +572,15 @@ impl Conv2dOp {
         w: (&CpuStorage, &Layout),
         b: Option<(&CpuStorage, &Layout)>,
     ) -> Result<(CpuStorage, Shape)> {
-        let bias = b.map(|(s, l)| slice::<T>(s, l)).transpose()?;
-        let y = kernels::forward(&self.0, slice::<T>(x.0, x.1)?, slice::<T>(w.0, w.1)?, bias)?;
+        let bias = b
+            .map(|(s, l)| storage_slice::<T>(s, l, "conv: operand"))
+            .transpose()?;
+        let y = kernels::forward(
+            &self.0,
+            storage_slice::<T>(x.0, x.1, "conv: operand")?,
+            storage_slice::<T>(w.0, w.1, "conv: operand")?,
+            bias,
+        )?;
         Ok((storage(y), out_shape(&self.0)))
     }
 
@@ -682,7 +680,11 @@ impl CustomOp2 for Conv2dGradInput {
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         dispatch!(s1, self.name(), |T| {
-            let dx = kernels::grad_input(&self.0, slice::<T>(s1, l1)?, slice::<T>(s2, l2)?)?;
+            let dx = kernels::grad_input(
+                &self.0,
+                storage_slice::<T>(s1, l1, "conv: operand")?,
+                storage_slice::<T>(s2, l2, "conv: operand")?,
+            )?;
             Ok((storage(dx), in_shape(&self.0)))
         })
     }
@@ -703,7 +705,11 @@ impl CustomOp2 for Conv2dGradWeight {
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         dispatch!(s1, self.name(), |T| {
-            let dw = kernels::grad_weight(&self.0, slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
+            let dw = kernels::grad_weight(
+                &self.0,
+                storage_slice::<T>(s1, l1, "conv: operand")?,
+                storage_slice::<T>(s2, l2, "conv: operand")?,
+            );
             Ok((storage(dw), weight_shape(&self.0)))
         })
     }
@@ -720,9 +726,17 @@ impl ConvTranspose2dOp {
         w: (&CpuStorage, &Layout),
         b: Option<(&CpuStorage, &Layout)>,
     ) -> Result<(CpuStorage, Shape)> {
-        let mut y = kernels::grad_input(&self.0, slice::<T>(x.0, x.1)?, slice::<T>(w.0, w.1)?)?;
+        let mut y = kernels::grad_input(
+            &self.0,
+            storage_slice::<T>(x.0, x.1, "conv: operand")?,
+            storage_slice::<T>(w.0, w.1, "conv: operand")?,
+        )?;
         if let Some((s, l)) = b {
-            add_channel_bias(&mut y, slice::<T>(s, l)?, self.0.h * self.0.w);
+            add_channel_bias(
+                &mut y,
+                storage_slice::<T>(s, l, "conv: operand")?,
+                self.0.h * self.0.w,
+            );
         }
         Ok((storage(y), in_shape(&self.0)))
     }

@@ -75,19 +75,29 @@ pub enum Conv3dMode {
 /// 0 = unset (read `COBEV_CONV3D`), 1 = checkpoint, 2 = composed.
 static CONV3D_MODE: AtomicU8 = AtomicU8::new(0);
 
-/// The mode: `COBEV_CONV3D` (`checkpoint`, the default, or `composed`), unless
-/// [`set_conv3d_mode`] chose one.
+/// The mode: `COBEV_CONV3D` (`checkpoint`, the default, or `composed`; an unknown value:
+/// [`crate::dispatch::env_switch`]), unless [`set_conv3d_mode`] chose one.
 pub fn conv3d_mode() -> Conv3dMode {
     match CONV3D_MODE.load(Ordering::Relaxed) {
         1 => Conv3dMode::Checkpoint,
         2 => Conv3dMode::Composed,
         _ => {
-            let m = match std::env::var("COBEV_CONV3D").as_deref() {
-                Ok("composed") => Conv3dMode::Composed,
-                _ => Conv3dMode::Checkpoint,
-            };
+            let m = crate::dispatch::env_switch("COBEV_CONV3D", Conv3dMode::Checkpoint);
             set_conv3d_mode(m);
             m
+        }
+    }
+}
+
+impl std::str::FromStr for Conv3dMode {
+    type Err = candle_core::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "checkpoint" => Ok(Conv3dMode::Checkpoint),
+            "composed" => Ok(Conv3dMode::Composed),
+            other => {
+                candle_core::bail!("COBEV_CONV3D must be 'checkpoint' or 'composed', got '{other}'")
+            }
         }
     }
 }
@@ -249,7 +259,7 @@ pub fn conv3d_composed(
     let xz = x.permute((4, 0, 1, 2, 3))?.contiguous()?;
     // Stock candle conv2d takes one stride for both axes: with different in-plane strides on
     // that backend, convolve at stride 1 and subsample.
-    let per_axis_ok = sx == sy || (conv_backend()? == ConvBackend::Fast && kernels_handle(&xz, w));
+    let per_axis_ok = sx == sy || (conv_backend() == ConvBackend::Fast && kernels_handle(&xz, w));
     let plane = Conv2dParams {
         stride: if per_axis_ok { [sx, sy] } else { [1, 1] },
         padding: [px, py],

@@ -30,6 +30,7 @@
 //! `|y − y_p| < 1` instead of reusing the forward's corner masks; the two agree except on a set
 //! of measure zero (sample coordinates exactly on an integer at the border).
 
+use crate::kernel::{contiguous_slice, Real};
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor};
 use rayon::prelude::*;
@@ -201,63 +202,6 @@ impl Geometry {
     }
     fn out_shape(&self) -> Shape {
         Shape::from((self.b, self.cout, self.ho, self.wo))
-    }
-}
-
-/// Element type of the kernels (f32 or f64); shared with the other ops of this crate.
-pub(crate) trait Real:
-    Copy
-    + Send
-    + Sync
-    + PartialOrd
-    + 'static
-    + std::ops::Add<Output = Self>
-    + std::ops::Sub<Output = Self>
-    + std::ops::Mul<Output = Self>
-    + std::ops::AddAssign
-{
-    const ZERO: Self;
-    const ONE: Self;
-    const NEG_INFINITY: Self;
-    fn is_nan_(self) -> bool;
-    fn from_isize(v: isize) -> Self;
-    fn floor_(self) -> Self;
-    fn to_isize(self) -> isize;
-}
-
-impl Real for f32 {
-    const ZERO: Self = 0.0;
-    const ONE: Self = 1.0;
-    const NEG_INFINITY: Self = f32::NEG_INFINITY;
-    fn is_nan_(self) -> bool {
-        self.is_nan()
-    }
-    fn from_isize(v: isize) -> Self {
-        v as f32
-    }
-    fn floor_(self) -> Self {
-        self.floor()
-    }
-    fn to_isize(self) -> isize {
-        self as isize
-    }
-}
-
-impl Real for f64 {
-    const ZERO: Self = 0.0;
-    const ONE: Self = 1.0;
-    const NEG_INFINITY: Self = f64::NEG_INFINITY;
-    fn is_nan_(self) -> bool {
-        self.is_nan()
-    }
-    fn from_isize(v: isize) -> Self {
-        v as f64
-    }
-    fn floor_(self) -> Self {
-        self.floor()
-    }
-    fn to_isize(self) -> isize {
-        self as isize
     }
 }
 
@@ -605,13 +549,6 @@ fn backward_kernel<T: Real>(x: &[T], off: &[T], wt: &[T], gout: &[T], geo: &Geom
         );
     }
     all
-}
-
-pub(crate) fn contiguous_slice<'a, T>(v: &'a [T], l: &Layout, what: &str) -> Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => bail!("{what} must be contiguous"),
-    }
 }
 
 struct DeformConv2dOp {

@@ -36,23 +36,34 @@ impl std::str::FromStr for OpsPath {
 /// 0: not decided yet (read `COBEV_OPS` on first use), 1: kernels, 2: generic.
 static PATH: AtomicU8 = AtomicU8::new(0);
 
-/// The process-wide choice: [`set_ops_path`], else `COBEV_OPS`, else [`OpsPath::Kernels`]. An
-/// unknown `COBEV_OPS` value is reported once and ignored (the kernels stay on).
+/// The process-wide choice: [`set_ops_path`], else `COBEV_OPS`, else [`OpsPath::Kernels`]
+/// (an unknown value: see [`env_switch`]).
 pub fn ops_path() -> OpsPath {
     match PATH.load(Ordering::Relaxed) {
         1 => OpsPath::Kernels,
         2 => OpsPath::Generic,
         _ => {
-            let p = match std::env::var("COBEV_OPS") {
-                Ok(v) => v.parse().unwrap_or_else(|e| {
-                    eprintln!("warning: {e}; using the CPU kernels");
-                    OpsPath::Kernels
-                }),
-                Err(_) => OpsPath::Kernels,
-            };
+            let p = env_switch("COBEV_OPS", OpsPath::Kernels);
             set_ops_path(p);
             p
         }
+    }
+}
+
+/// A process-wide switch read from the environment variable `var`: unset, `default`; a value
+/// its `FromStr` refuses is reported on stderr (the message names the variable and the values
+/// it takes) and `default` is used. Every environment switch of this crate follows this rule
+/// (`COBEV_OPS`, `COBEV_CONV`, `COBEV_CONV3D`), each read once and then kept.
+pub fn env_switch<T>(var: &str, default: T) -> T
+where
+    T: std::str::FromStr<Err = candle_core::Error> + std::fmt::Debug,
+{
+    match std::env::var(var) {
+        Ok(v) => v.parse().unwrap_or_else(|e| {
+            eprintln!("warning: {e}; using {default:?}");
+            default
+        }),
+        Err(_) => default,
     }
 }
 

@@ -13,6 +13,7 @@ pub mod conv3d;
 pub mod dcn;
 pub mod dispatch;
 pub mod gradcheck;
+pub mod kernel;
 pub mod maxpool;
 pub mod parity_cases;
 pub mod relu;

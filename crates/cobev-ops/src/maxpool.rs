@@ -9,7 +9,7 @@
 //! strictly greater value wins (a NaN always wins); the whole gradient of an output goes to that
 //! one winning element. The backward recomputes the winner instead of storing indices.
 
-use crate::dcn::{contiguous_slice, Real};
+use crate::kernel::{contiguous_slice, Real};
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 

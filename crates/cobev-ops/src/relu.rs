@@ -5,7 +5,7 @@
 //! is one pass over the gradient and the output: `dx = dy · [y > 0]` (the subgradient at 0 is
 //! 0, as in PyTorch; candle's is 1).
 
-use crate::dcn::contiguous_slice;
+use crate::kernel::contiguous_slice;
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 

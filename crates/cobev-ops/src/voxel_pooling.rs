@@ -27,6 +27,7 @@
 //! The op is a `CustomOp2` on `(prob, ctx)`; its backward calls a second, gradient-free
 //! `CustomOp3` kernel. f32 and f64 are supported (f64 for the gradient checks). CPU only.
 
+use crate::kernel::{storage_slice, DisjointWrites};
 use std::sync::{Arc, OnceLock};
 
 use candle_core::{
@@ -348,26 +349,6 @@ fn check_inputs(prob: &Tensor, ctx: &Tensor, plans: &[Arc<PoolingPlan>]) -> Resu
     })
 }
 
-fn contiguous_slice<'a, T: WithDType>(
-    s: &'a CpuStorage,
-    l: &Layout,
-    what: &str,
-) -> Result<&'a [T]> {
-    let data = T::cpu_storage_as_slice(s)?;
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => bail!("voxel pooling: {what} must be contiguous"),
-    }
-}
-
-/// A raw pointer that may be shared between the threads of one kernel. Every use below writes a
-/// set of elements that no other thread touches (disjoint voxel tiles, or points owned by one
-/// voxel), which is what makes the `Sync` claim sound.
-#[derive(Clone, Copy)]
-struct DisjointWrites<T>(*mut T);
-unsafe impl<T: Send> Send for DisjointWrites<T> {}
-unsafe impl<T: Send> Sync for DisjointWrites<T> {}
-
 impl<T> DisjointWrites<T> {
     /// # Safety
     /// `i` must be in bounds and no other thread may access element `i` concurrently.
@@ -557,14 +538,14 @@ impl CustomOp2 for PoolFwd {
         let s = self.shapes;
         let out = match (s1, s2) {
             (CpuStorage::F32(_), CpuStorage::F32(_)) => CpuStorage::F32(forward_kernel::<f32>(
-                contiguous_slice(s1, l1, "prob")?,
-                contiguous_slice(s2, l2, "ctx")?,
+                storage_slice(s1, l1, "voxel pooling: prob")?,
+                storage_slice(s2, l2, "voxel pooling: ctx")?,
                 &self.plans,
                 s,
             )?),
             (CpuStorage::F64(_), CpuStorage::F64(_)) => CpuStorage::F64(forward_kernel::<f64>(
-                contiguous_slice(s1, l1, "prob")?,
-                contiguous_slice(s2, l2, "ctx")?,
+                storage_slice(s1, l1, "voxel pooling: prob")?,
+                storage_slice(s2, l2, "voxel pooling: ctx")?,
                 &self.plans,
                 s,
             )?),
@@ -621,18 +602,18 @@ impl CustomOp3 for PoolBwd {
         let out = match (s1, s2, s3) {
             (CpuStorage::F32(_), CpuStorage::F32(_), CpuStorage::F32(_)) => {
                 CpuStorage::F32(backward_kernel::<f32>(
-                    contiguous_slice(s1, l1, "grad")?,
-                    contiguous_slice(s2, l2, "prob")?,
-                    contiguous_slice(s3, l3, "ctx")?,
+                    storage_slice(s1, l1, "voxel pooling: grad")?,
+                    storage_slice(s2, l2, "voxel pooling: prob")?,
+                    storage_slice(s3, l3, "voxel pooling: ctx")?,
                     &self.plans,
                     s,
                 )?)
             }
             (CpuStorage::F64(_), CpuStorage::F64(_), CpuStorage::F64(_)) => {
                 CpuStorage::F64(backward_kernel::<f64>(
-                    contiguous_slice(s1, l1, "grad")?,
-                    contiguous_slice(s2, l2, "prob")?,
-                    contiguous_slice(s3, l3, "ctx")?,
+                    storage_slice(s1, l1, "voxel pooling: grad")?,
+                    storage_slice(s2, l2, "voxel pooling: prob")?,
+                    storage_slice(s3, l3, "voxel pooling: ctx")?,
                     &self.plans,
                     s,
                 )?)

@@ -11,22 +11,11 @@
 //! Every call here is single-threaded: the convolution kernels parallelise over tiles with rayon
 //! themselves, one GEMM per core, so nothing oversubscribes the cores.
 
-/// The float types the kernels are generic over (f32 for training, f64 for gradient checks).
-pub trait Float:
-    Copy
-    + Send
-    + Sync
-    + Default
-    + PartialEq
-    + std::fmt::Debug
-    + std::ops::Add<Output = Self>
-    + std::ops::AddAssign
-    + std::ops::Mul<Output = Self>
-    + 'static
-{
-    const ZERO: Self;
-    const ONE: Self;
+use crate::kernel::Real;
 
+/// The float types the conv kernels are generic over ([`Real`]: f32 for training, f64 for
+/// gradient checks), with a per-thread scratch buffer.
+pub trait Float: Real + Default + PartialEq + std::fmt::Debug {
     /// Runs `f` on this thread's scratch buffer of at least `len` elements (contents
     /// unspecified). The conv kernels' column tiles live there, so repeated convs reuse warm,
     /// already-mapped memory instead of page-faulting fresh multi-MiB buffers on every tile
@@ -41,8 +30,6 @@ macro_rules! impl_float {
             static $tls: std::cell::RefCell<Vec<$t>> = const { std::cell::RefCell::new(Vec::new()) };
         }
         impl Float for $t {
-            const ZERO: Self = 0.0;
-            const ONE: Self = 1.0;
             fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R {
                 $tls.with(|cell| match cell.try_borrow_mut() {
                     Ok(mut v) => {

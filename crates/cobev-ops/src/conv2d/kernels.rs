@@ -18,6 +18,7 @@
 
 use super::gemm::{gemm, Float, MatMut, MatRef};
 use super::im2col::{col2im_add, im2col};
+use crate::kernel::DisjointWrites;
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
@@ -63,17 +64,6 @@ impl Geom {
     /// 1×1, stride 1, no padding: the input image is already the column matrix (`C × H·W`).
     fn pointwise(&self) -> bool {
         self.kh == 1 && self.kw == 1 && self.sh == 1 && self.sw == 1 && self.ph == 0 && self.pw == 0
-    }
-}
-
-/// A raw output pointer shared by parallel tiles that write disjoint elements.
-struct SyncPtr<T>(*mut T);
-// SAFETY: only used for disjoint writes, see the call sites.
-unsafe impl<T: Send> Send for SyncPtr<T> {}
-unsafe impl<T: Send> Sync for SyncPtr<T> {}
-impl<T> SyncPtr<T> {
-    fn get(&self) -> *mut T {
-        self.0
     }
 }
 
@@ -140,7 +130,7 @@ pub(crate) fn forward<T: Float>(
     };
     let tile = tile_len::<T>(target, g.c * g.kh * g.kw, p);
     let ntiles = p.div_ceil(tile);
-    let y_ptr = SyncPtr(y.as_mut_ptr());
+    let y_ptr = DisjointWrites(y.as_mut_ptr());
     let col_len = if g.pointwise() {
         0
     } else {
@@ -247,7 +237,7 @@ fn pointwise_grad_input<T: Float>(g: &Geom, dy: &[T], w: &[T], dx: &mut [T]) {
     let (p, og, cg) = (g.out_pixels(), g.og(), g.cg());
     let tile = tile_len::<T>(POINTWISE_TILE, g.o, p);
     let ntiles = p.div_ceil(tile);
-    let dx_ptr = SyncPtr(dx.as_mut_ptr());
+    let dx_ptr = DisjointWrites(dx.as_mut_ptr());
     (0..g.n * ntiles).into_par_iter().for_each(|item| {
         let (n, (t0, len)) = (item / ntiles, tile_range(item % ntiles, tile, p));
         for gi in 0..g.groups {
