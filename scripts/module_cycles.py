@@ -3,7 +3,8 @@
 
 A module depends on another when its code (comments and its `mod tests` aside) names
 `crate::<other>`. Prints every strongly connected group of two or more modules with the edges
-inside it, and exits 1 when there is one. Run by .ci/run.
+inside it, and exits 1 when there is one; the files of each module folder are checked the same way. Run
+by .ci/run.
 """
 import glob
 import os
@@ -63,6 +64,29 @@ def circles(g):
     return out
 
 
+def folder_graphs(src):
+    """The same graph among the files of each module folder (`crate::<folder>::<file>` or
+    `super::<file>` from a sibling)."""
+    out = {}
+    for d in sorted(glob.glob(os.path.join(src, "*", ""))):
+        folder = os.path.basename(os.path.dirname(d))
+        g = {}
+        for f in glob.glob(os.path.join(d, "*.rs")):
+            name = os.path.basename(f)[:-3]
+            if name == "mod":
+                continue
+            text = open(f, encoding="utf-8").read()
+            cut = text.find("#[cfg(test)]\nmod tests")
+            if cut >= 0:
+                text = text[:cut]
+            code = "\n".join(l for l in text.split("\n") if not l.strip().startswith("//"))
+            deps = set(re.findall(r"crate::%s::([a-z_0-9]+)" % folder, code))
+            deps |= set(re.findall(r"super::([a-z_0-9]+)", code))
+            g[name] = deps - {name}
+        out[folder] = g
+    return out
+
+
 def main():
     found = 0
     for src in sorted(glob.glob(os.path.join(ROOT, "crates", "*", "src"))) + [os.path.join(ROOT, "cli", "src")]:
@@ -73,6 +97,12 @@ def main():
             print(f"{crate}: modules in a circle: {', '.join(comp)}")
             for m in comp:
                 print(f"    {m} -> {', '.join(sorted(g[m] & set(comp)))}")
+        for folder, fg in folder_graphs(src).items():
+            for comp in circles(fg):
+                found += 1
+                print(f"{crate}: files of {folder}/ in a circle: {', '.join(comp)}")
+                for m in comp:
+                    print(f"    {m} -> {', '.join(sorted(fg[m] & set(comp)))}")
     if found:
         sys.exit(1)
     print("no import circles between the modules of any crate")

@@ -1188,7 +1188,7 @@ pub enum RyConvention {
     Geometric,
     /// The label converter's pair applied to a physical heading: what `BevHeight` writes here,
     /// and what detections of the physical box convention are exported with
-    /// (`cobev_model::decode::to_kitti`), so that their headings read like the benchmark's
+    /// (`cobev_model::head::decode::to_kitti`), so that their headings read like the benchmark's
     /// labels. (The converter's ry ignores the camera's yaw about the ego z axis: a label's ry
     /// differs from the geometric one by that yaw, up to 6° on the synthetic cameras, and
     /// detections must share the quirk to overlap their labels.)

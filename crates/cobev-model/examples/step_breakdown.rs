@@ -15,7 +15,7 @@ use cobev_data::augment::{BdaParams, IdaParams};
 use cobev_data::frames::{rigid, rot_y, rot_z, CameraCalib, Vec3};
 use cobev_model::config::DetectorConfig;
 use cobev_model::detector::Detector;
-use cobev_model::lifting_geometry::LiftingCamera;
+use cobev_model::lifting::lifting_geometry::LiftingCamera;
 use nalgebra::Matrix3;
 
 const REPS: usize = 3;

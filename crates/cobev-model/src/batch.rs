@@ -11,11 +11,11 @@ use cobev_data::augment::{BdaParams, IdaParams};
 use cobev_data::sample::{ClassList, Sample};
 
 use crate::config::DetectorConfig;
-use crate::depth_height_supervision::LiftTargets;
-use crate::frustum::Frustum;
-use crate::image_norm::normalize_rgb;
-use crate::lifting_geometry::LiftingCamera;
-use crate::targets::GtObject;
+use crate::head::targets::GtObject;
+use crate::image::image_norm::normalize_rgb;
+use crate::lifting::depth_height_supervision::LiftTargets;
+use crate::lifting::frustum::Frustum;
+use crate::lifting::lifting_geometry::LiftingCamera;
 
 /// The augmentation of one sample.
 #[derive(Debug, Clone, Copy, PartialEq)]

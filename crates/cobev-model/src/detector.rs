@@ -18,21 +18,21 @@
 use candle_core::{bail, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 
-use crate::backbone::{ResNet, ResNetConfig};
 use crate::batch::Batch;
-use crate::bev_encoder::BevEncoder;
-use crate::camera_aware_hybrid_lifting::{DepthHeightNet, DepthHeightNetConfig};
-use crate::centerpoint_head::{CenterPointHead, HeadOutput};
+use crate::bev::bev_encoder::BevEncoder;
+use crate::bev::fusion::Fusion;
+use crate::bev::partial_pillar_pooling::LiftingPlanner;
 use crate::config::{CameraNorm, DetectorConfig, GridConfig, LiftingMode};
-use crate::decode::{decode, DecodeSpec, Detection};
-use crate::depth_height_supervision::bin_bce_loss;
-use crate::fusion::Fusion;
-use crate::losses::{detection_loss, DetectionLoss};
-use crate::neck::{SecondFpn, SecondFpnConfig};
+use crate::head::centerpoint_head::{CenterPointHead, HeadOutput};
+use crate::head::decode::{decode, DecodeSpec, Detection};
+use crate::head::losses::{detection_loss, DetectionLoss};
+use crate::head::targets::{build_targets, TargetSpec};
+use crate::image::backbone::{ResNet, ResNetConfig};
+use crate::image::neck::{SecondFpn, SecondFpnConfig};
+use crate::lifting::camera_aware_hybrid_lifting::{DepthHeightNet, DepthHeightNetConfig};
+use crate::lifting::depth_height_supervision::bin_bce_loss;
 use crate::nn::{BatchNormConfig, CountParams};
 use crate::param_count::{is_buffer, shape_only, varmap_shapes, ParamTable};
-use crate::partial_pillar_pooling::LiftingPlanner;
-use crate::targets::{build_targets, TargetSpec};
 
 /// Parameter prefix of the camera vector's BatchNorm1d (`lifting.camera_norm`).
 pub const CAMERA_NORM_PREFIX: &str = "backbone.depth_height_net.bn.";

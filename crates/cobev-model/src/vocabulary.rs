@@ -89,3 +89,16 @@ pub fn in_range_f64(field: &str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigE
         ))
     }
 }
+
+/// `0 < v ≤ hi`, finite.
+pub(crate) fn check_pos(field: &str, v: f64, hi: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v > 0.0 && v <= hi {
+        Ok(())
+    } else {
+        Err(ConfigError::new(
+            field,
+            v.to_string(),
+            format!("a value in (0, {hi}]"),
+        ))
+    }
+}

@@ -20,6 +20,7 @@
 
 pub mod bench;
 pub mod gemm;
+mod geom;
 mod im2col;
 mod kernels;
 

@@ -25,10 +25,10 @@ use cobev_data::sample::ClassList;
 use cobev_eval::Protocol;
 use cobev_model::batch::SampleAugmentation;
 use cobev_model::config::DetectorConfig;
-use cobev_model::decode::{to_kitti, Detection, KittiExport};
-use cobev_model::depth_height_supervision::{frustum_cell, nearest_bin};
-use cobev_model::frustum::Frustum;
-use cobev_model::lifting_geometry::{LiftingCamera, LiftingTransform};
+use cobev_model::head::decode::{to_kitti, Detection, KittiExport};
+use cobev_model::lifting::depth_height_supervision::{frustum_cell, nearest_bin};
+use cobev_model::lifting::frustum::Frustum;
+use cobev_model::lifting::lifting_geometry::{LiftingCamera, LiftingTransform};
 
 use crate::error::{PipelineError, Result};
 use crate::inference::{InferFrame, Predictor};

@@ -31,9 +31,9 @@ use std::path::{Path, PathBuf};
 use cobev_data::augment::{AugmentConfig, IdaAugConfig};
 use cobev_data::dataset::DatasetSpec;
 use cobev_data::DataError;
-use cobev_model::bev_distillation::DistillConfig;
 use cobev_model::config::DetectorConfig;
-use cobev_model::teacher::TeacherConfig;
+use cobev_model::distillation::bev_distillation::DistillConfig;
+use cobev_model::distillation::teacher::TeacherConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{PipelineError, Result};

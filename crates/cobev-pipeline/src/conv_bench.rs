@@ -10,13 +10,13 @@ use candle_core::{DType, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use cobev_data::augment::{BdaParams, IdaParams};
 use cobev_data::frames::{rigid, rot_y, CameraCalib, Vec3};
-use cobev_model::backbone::{ResNet, ResNetConfig};
 use cobev_model::batch::Batch;
-use cobev_model::camera_aware_hybrid_lifting::{DepthHeightNet, DepthHeightNetConfig};
 use cobev_model::config::DetectorConfig;
 use cobev_model::detector::Detector;
-use cobev_model::lifting_geometry::LiftingCamera;
-use cobev_model::neck::{SecondFpn, SecondFpnConfig};
+use cobev_model::image::backbone::{ResNet, ResNetConfig};
+use cobev_model::image::neck::{SecondFpn, SecondFpnConfig};
+use cobev_model::lifting::camera_aware_hybrid_lifting::{DepthHeightNet, DepthHeightNetConfig};
+use cobev_model::lifting::lifting_geometry::LiftingCamera;
 use cobev_ops::conv2d::bench::{
     dair_r50_shapes, format_table, median, min, time_passes, time_shape, ConvKind,
 };

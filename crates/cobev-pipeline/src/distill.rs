@@ -28,17 +28,17 @@ use cobev_data::kitti::KittiObject;
 use cobev_data::pcd::Point;
 use cobev_data::sample::Sample;
 use cobev_model::batch::{Batch, SampleAugmentation};
-use cobev_model::bev_distillation::{
+use cobev_model::config::DetectorConfig;
+use cobev_model::detector::Detector;
+use cobev_model::distillation::bev_distillation::{
     distillation_loss, DistillAdapter, DistillConfig, DistillInputs,
 };
-use cobev_model::centerpoint_head::HeadOutput;
-use cobev_model::config::DetectorConfig;
-use cobev_model::decode::{decode, to_kitti};
-use cobev_model::detector::Detector;
-use cobev_model::losses::detection_loss;
+use cobev_model::distillation::teacher::{student_levels, BevDetector, Teacher, TeacherConfig};
+use cobev_model::head::centerpoint_head::HeadOutput;
+use cobev_model::head::decode::{decode, to_kitti};
+use cobev_model::head::losses::detection_loss;
+use cobev_model::head::targets::build_targets;
 use cobev_model::param_count::shape_only;
-use cobev_model::targets::build_targets;
-use cobev_model::teacher::{student_levels, BevDetector, Teacher, TeacherConfig};
 use rayon::prelude::*;
 use serde_json::json;
 

@@ -32,12 +32,12 @@ use candle_core::{DType, Device, Tensor, TensorId};
 use candle_nn::VarMap;
 use cobev_data::augment::BdaParams;
 use cobev_data::frames::CameraCalib;
-use cobev_model::backbone::{ResBlock, ResNet};
 use cobev_model::batch::SampleAugmentation;
 use cobev_model::config::DetectorConfig;
 use cobev_model::detector::Detector;
-use cobev_model::lifting_geometry::LiftingCamera;
-use cobev_model::neck::{Resample, SecondFpn};
+use cobev_model::image::backbone::{ResBlock, ResNet};
+use cobev_model::image::neck::{Resample, SecondFpn};
+use cobev_model::lifting::lifting_geometry::LiftingCamera;
 use cobev_model::nn::{BatchNorm, Conv2d};
 use serde::{Deserialize, Serialize};
 
@@ -482,8 +482,8 @@ pub fn load_bundle(dir: &Path) -> Result<Bundle> {
 
 /// Largest absolute difference between two runs' head outputs, per output name.
 pub fn head_output_diff(
-    a: &cobev_model::centerpoint_head::HeadOutput,
-    b: &cobev_model::centerpoint_head::HeadOutput,
+    a: &cobev_model::head::centerpoint_head::HeadOutput,
+    b: &cobev_model::head::centerpoint_head::HeadOutput,
 ) -> Result<BTreeMap<String, f64>> {
     let mut out = BTreeMap::new();
     for (i, (x, y)) in a.tasks.iter().zip(&b.tasks).enumerate() {

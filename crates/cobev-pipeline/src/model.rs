@@ -15,8 +15,8 @@ use cobev_data::sample::{ClassList, Sample};
 use cobev_eval::Protocol;
 use cobev_model::batch::{Batch, SampleAugmentation};
 use cobev_model::config::DetectorConfig;
-use cobev_model::decode::{to_kitti, KittiExport};
 use cobev_model::detector::Detector;
+use cobev_model::head::decode::{to_kitti, KittiExport};
 use cobev_model::nn::Dropout;
 use rayon::prelude::*;
 
@@ -118,7 +118,7 @@ pub fn from_checkpoint(
 /// The logged parts of a detection loss: `heatmap` and `bbox`, each summed over the tasks,
 /// and `depth` / `height` when the lifting is supervised (detached).
 pub fn loss_parts(
-    l: &cobev_model::losses::DetectionLoss,
+    l: &cobev_model::head::losses::DetectionLoss,
 ) -> Result<std::collections::BTreeMap<String, candle_core::Tensor>> {
     let mut heat = Vec::new();
     let mut bbox = Vec::new();
@@ -247,7 +247,7 @@ impl SampleLoader {
     /// variance of the camera vectors of up to `n` training samples spread evenly over the
     /// split, each with its epoch-0 augmentation drawn (`epoch_seed`): what the network sees.
     pub fn set_camera_norm_stats(&self, vm: &VarMap, n: usize, epoch_seed: u64) -> Result<()> {
-        use cobev_model::lifting_geometry::LiftingCamera;
+        use cobev_model::lifting::lifting_geometry::LiftingCamera;
         let len = self.ds.len();
         let n = n.clamp(1, len.max(1));
         let picks: Vec<usize> = (0..n).map(|k| k * len / n).collect();
@@ -440,7 +440,7 @@ mod memory_tests {
         // benchmark's ground-truth converter writes for that object.
         use cobev_data::dair::{objects_to_kitti, DairObject, KittiConversion};
         use cobev_data::frames::{rigid, rot_y, rot_z, wrap_angle, CameraCalib, EgoBox, Vec3};
-        use cobev_model::decode::{to_kitti, Detection};
+        use cobev_model::head::decode::{to_kitti, Detection};
         let r0 = nalgebra::Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
         let calib = CameraCalib {
             k: nalgebra::Matrix3::new(500.0, 0.0, 320.0, 0.0, 500.0, 180.0, 0.0, 0.0, 1.0),

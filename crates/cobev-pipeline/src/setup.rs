@@ -434,7 +434,7 @@ impl TrainingSetup {
         }
         if let (Some(p), None, false) = (&cfg.model.backbone.pretrained, &run.init_from, run.resume)
         {
-            let r = cobev_model::backbone::load_torchvision_weights(
+            let r = cobev_model::image::backbone::load_torchvision_weights(
                 varmap,
                 p,
                 "backbone.img_backbone.",

@@ -14,36 +14,21 @@ use std::path::Path;
 use cobev_data::DataError;
 use serde::{Deserialize, Serialize};
 
-use crate::frustum::FrustumConfig;
+use crate::lifting::frustum::FrustumConfig;
 use crate::vocabulary::{in_range, in_range_f64, ConfigError, Convention};
 
 pub mod memory;
 
+// The sections defined beside the code they configure, re-exported so that the whole config
+// tree reads from this module.
+pub use crate::image::backbone::ImageBackboneConfig;
+pub use crate::image::image_norm::{ChannelOrder, ImageConfig};
+pub use crate::image::neck::ImageNeckConfig;
+pub use crate::lifting::camera_aware_hybrid_lifting::{CameraNorm, LiftingConfig, LiftingMode};
+
 // ---------------------------------------------------------------------------------------------
 // Enumerations
 // ---------------------------------------------------------------------------------------------
-
-/// Which view transformation lifts the image features (paper Tab. "lifting" ablation).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum LiftingMode {
-    /// CoBEV: depth and height branches, fused in 3D.
-    #[default]
-    Hybrid,
-    /// BEVDepth-like: only the depth branch, pooled into a full pillar; no fusion.
-    DepthOnly,
-    /// BEVHeight-like: only the height branch, pooled into a full pillar; no fusion.
-    HeightOnly,
-}
-
-impl LiftingMode {
-    pub fn has_depth(self) -> bool {
-        matches!(self, LiftingMode::Hybrid | LiftingMode::DepthOnly)
-    }
-    pub fn has_height(self) -> bool {
-        matches!(self, LiftingMode::Hybrid | LiftingMode::HeightOnly)
-    }
-}
 
 /// How the depth volume D and the height volume H are fused (architecture.md §3; paper fusion
 /// ablation). The mapping of the paper's names to the code's modules is the one in the notes.
@@ -90,262 +75,9 @@ pub enum BoxConvention {
     ReferenceDxW,
 }
 
-/// Channel order of the normalised network input.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum ChannelOrder {
-    /// mmcv `imnormalize(to_rgb=True)` on an RGB image: the network sees B, G, R
-    /// (geometry.md §2 item 3). Required for reference weights.
-    #[default]
-    Bgr,
-    Rgb,
-}
-
 // ---------------------------------------------------------------------------------------------
 // Sections
 // ---------------------------------------------------------------------------------------------
-
-/// Normalisation of the network input (its size and stride live in [`FrustumConfig`]).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ImageConfig {
-    /// Per-channel mean and std, indexed by the channel *position* of the network input
-    /// (after the channel reordering), as mmcv applies them.
-    pub mean: [f64; 3],
-    pub std: [f64; 3],
-    pub channel_order: ChannelOrder,
-}
-
-impl Default for ImageConfig {
-    fn default() -> Self {
-        ImageConfig {
-            mean: [123.675, 116.28, 103.53],
-            std: [58.395, 57.12, 57.375],
-            channel_order: ChannelOrder::Bgr,
-        }
-    }
-}
-
-impl ImageConfig {
-    fn validate(&self) -> Result<(), ConfigError> {
-        for i in 0..3 {
-            in_range_f64(&format!("mean[{i}]"), self.mean[i], -1e4, 1e4)?;
-            check_pos(&format!("std[{i}]"), self.std[i], 1e4)?;
-        }
-        Ok(())
-    }
-}
-
-/// The image backbone (mmdet `ResNet`, pytorch style).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ImageBackboneConfig {
-    /// ResNet depth: 18, 34, 50, 101 or 152.
-    pub depth: usize,
-    /// mmdet `frozen_stages`: −1 freezes nothing, 0 the stem (conv1 + bn1), k also layer1..k.
-    pub frozen_stages: i32,
-    /// Keep every BatchNorm in eval mode during training.
-    pub norm_eval: bool,
-    /// Planes of the stem and of stage 1 (stage i has `width·2^i`): 64 as in torchvision,
-    /// whose weights need it; narrower trunks are cheaper to train from scratch.
-    #[serde(default = "default_width", skip_serializing_if = "is_default_width")]
-    pub width: usize,
-    /// torchvision ResNet weights (`.pth` as torchvision publishes them, or converted
-    /// `.safetensors`) loaded into the backbone before training. Without them nothing is
-    /// frozen: `frozen_stages` applies only to pretrained weights (freezing a random stem
-    /// would keep it random).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub pretrained: Option<std::path::PathBuf>,
-}
-
-impl Default for ImageBackboneConfig {
-    fn default() -> Self {
-        ImageBackboneConfig {
-            depth: 101,
-            frozen_stages: 0,
-            norm_eval: false,
-            width: default_width(),
-            pretrained: None,
-        }
-    }
-}
-
-fn default_width() -> usize {
-    64
-}
-
-fn is_default_width(w: &usize) -> bool {
-    *w == default_width()
-}
-
-impl ImageBackboneConfig {
-    /// The stages actually frozen: `frozen_stages` with pretrained weights, none (−1) without.
-    pub fn effective_frozen_stages(&self) -> i32 {
-        if self.pretrained.is_some() {
-            self.frozen_stages
-        } else {
-            -1
-        }
-    }
-
-    /// Channels of C2..C5.
-    pub fn stage_channels(&self) -> [usize; 4] {
-        let e = if self.depth >= 50 { 4 } else { 1 };
-        let w = self.width;
-        [w * e, 2 * w * e, 4 * w * e, 8 * w * e]
-    }
-
-    fn validate(&self) -> Result<(), ConfigError> {
-        if ![18, 34, 50, 101, 152].contains(&self.depth) {
-            return Err(ConfigError::new(
-                "depth",
-                self.depth.to_string(),
-                "one of 18, 34, 50, 101, 152",
-            ));
-        }
-        if !(-1..=4).contains(&self.frozen_stages) {
-            return Err(ConfigError::new(
-                "frozen_stages",
-                self.frozen_stages.to_string(),
-                "an integer in [-1, 4]",
-            ));
-        }
-        in_range("width", self.width, 4, 256)?;
-        if self.pretrained.is_some() && self.width != default_width() {
-            return Err(ConfigError::new(
-                "width",
-                self.width.to_string(),
-                "64 with `pretrained` (torchvision's ResNets are 64 wide)",
-            ));
-        }
-        Ok(())
-    }
-}
-
-/// The image neck (mmdet3d `SECONDFPN` on C2..C5).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ImageNeckConfig {
-    /// Upsample stride per input level; < 1 means a strided conv with k = s = 1/stride.
-    pub upsample_strides: Vec<f64>,
-    pub out_channels: Vec<usize>,
-}
-
-impl Default for ImageNeckConfig {
-    fn default() -> Self {
-        ImageNeckConfig {
-            upsample_strides: vec![0.25, 0.5, 1.0, 2.0],
-            out_channels: vec![128; 4],
-        }
-    }
-}
-
-impl ImageNeckConfig {
-    pub fn total_channels(&self) -> usize {
-        self.out_channels.iter().sum()
-    }
-
-    fn validate(&self) -> Result<(), ConfigError> {
-        if self.upsample_strides.len() != 4 {
-            return Err(ConfigError::new(
-                "upsample_strides",
-                format!("{:?}", self.upsample_strides),
-                "4 values, one per backbone stage C2..C5",
-            ));
-        }
-        if self.out_channels.len() != 4 {
-            return Err(ConfigError::new(
-                "out_channels",
-                format!("{:?}", self.out_channels),
-                "4 values, one per backbone stage C2..C5",
-            ));
-        }
-        for (i, s) in self.upsample_strides.iter().enumerate() {
-            let ok = [0.125, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0].contains(s);
-            if !ok {
-                return Err(ConfigError::new(
-                    format!("upsample_strides[{i}]"),
-                    s.to_string(),
-                    "one of 0.125, 0.25, 0.5, 1, 2, 4, 8",
-                ));
-            }
-        }
-        for (i, c) in self.out_channels.iter().enumerate() {
-            in_range(&format!("out_channels[{i}]"), *c, 1, 4096)?;
-        }
-        Ok(())
-    }
-}
-
-/// The camera-aware hybrid lifting's network side (its bins live in [`FrustumConfig`]).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct LiftingConfig {
-    pub mode: LiftingMode,
-    /// Context (and BEV) channels C.
-    pub context_channels: usize,
-    /// DepthHeightNet's mid channels (its input is the image neck's output).
-    pub mid_channels: usize,
-    /// Dropout probability after each ASPP (the reference's 0.5; active in training only).
-    pub aspp_dropout: f64,
-    /// How the 27-d camera vector is normalised before the camera-aware MLPs.
-    #[serde(default, skip_serializing_if = "CameraNorm::is_batch")]
-    pub camera_norm: CameraNorm,
-}
-
-/// The normalisation of the camera vector (DepthHeightNet's `bn`, a BatchNorm1d(27)).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum CameraNorm {
-    /// The reference's BatchNorm1d, batch statistics in training. On the small batches of a CPU
-    /// run, drawn from a few fixed cameras, those statistics are degenerate (a camera repeated
-    /// across the batch has zero variance) and far from the running ones used at inference.
-    #[default]
-    Batch,
-    /// The same layer in eval mode throughout, its statistics set once from the training set's
-    /// camera vectors before training (a fixed standardisation: training and inference agree).
-    Frozen,
-}
-
-impl CameraNorm {
-    pub fn is_batch(&self) -> bool {
-        *self == CameraNorm::Batch
-    }
-}
-
-impl Default for LiftingConfig {
-    fn default() -> Self {
-        LiftingConfig {
-            mode: LiftingMode::Hybrid,
-            context_channels: 80,
-            mid_channels: 512,
-            aspp_dropout: 0.5,
-            camera_norm: CameraNorm::Batch,
-        }
-    }
-}
-
-impl LiftingConfig {
-    fn validate(&self) -> Result<(), ConfigError> {
-        in_range("context_channels", self.context_channels, 1, 1024)?;
-        in_range("mid_channels", self.mid_channels, 1, 4096)?;
-        if self.mid_channels & 3 != 0 {
-            return Err(ConfigError::new(
-                "mid_channels",
-                self.mid_channels,
-                "a multiple of 4 (the DCN has 4 groups)",
-            ));
-        }
-        if !(0.0..1.0).contains(&self.aspp_dropout) {
-            return Err(ConfigError::new(
-                "aspp_dropout",
-                self.aspp_dropout,
-                "a probability in [0, 1)",
-            ));
-        }
-        Ok(())
-    }
-}
 
 /// The voxel grid of the partial-pillar pooling; its x/y cells are the BEV cells.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -1027,18 +759,6 @@ impl DetectorConfig {
 // ---------------------------------------------------------------------------------------------
 // Checks
 // ---------------------------------------------------------------------------------------------
-
-fn check_pos(field: &str, v: f64, hi: f64) -> Result<(), ConfigError> {
-    if v.is_finite() && v > 0.0 && v <= hi {
-        Ok(())
-    } else {
-        Err(ConfigError::new(
-            field,
-            v.to_string(),
-            format!("a value in (0, {hi}]"),
-        ))
-    }
-}
 
 impl DetectorConfig {
     /// Checks the head's classes against the class list of the dataset it is trained or

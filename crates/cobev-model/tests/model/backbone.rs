@@ -7,7 +7,7 @@ use crate::common::{fixture, get, load, max_abs_diff, max_rel_diff};
 use crate::module_gradcheck::{assert_all_touched, check_module};
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
-use cobev_model::backbone::{ResNet, ResNetConfig};
+use cobev_model::image::backbone::{ResNet, ResNetConfig};
 use cobev_model::nn::weights::{load_safetensors, LoadOptions, WeightsError};
 use cobev_model::nn::CountParams;
 use cobev_ops::gradcheck::seeded_randn;
@@ -244,7 +244,7 @@ fn tiny_resnets_gradcheck() {
 /// is refused by name.
 #[test]
 fn torchvision_loader_ignores_fc_and_names_extra_keys() {
-    use cobev_model::backbone::load_torchvision_weights;
+    use cobev_model::image::backbone::load_torchvision_weights;
     let dev = Device::Cpu;
     let mut file = load("resnet/weights.safetensors");
     file.insert(

@@ -7,7 +7,7 @@
 use crate::module_gradcheck::{assert_all_touched, check_module};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use cobev_model::bev_encoder::BevEncoder;
+use cobev_model::bev::bev_encoder::BevEncoder;
 use cobev_model::config::BevEncoderConfig;
 use cobev_model::nn::CountParams;
 use cobev_ops::gradcheck::seeded_randn;

@@ -9,11 +9,11 @@ use crate::module_gradcheck::{assert_all_touched, check_module};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use cobev_data::frames::CameraCalib;
-use cobev_model::camera_aware_hybrid_lifting::{
+use cobev_model::config::LiftingMode;
+use cobev_model::lifting::camera_aware_hybrid_lifting::{
     camera_vectors, DepthHeightNet, DepthHeightNetConfig, LiftingTrace,
 };
-use cobev_model::config::LiftingMode;
-use cobev_model::lifting_geometry::LiftingCamera;
+use cobev_model::lifting::lifting_geometry::LiftingCamera;
 use cobev_model::nn::weights::{load_safetensors, LoadOptions};
 use cobev_model::nn::CountParams;
 use cobev_ops::gradcheck::seeded_randn;

@@ -4,8 +4,8 @@
 use crate::module_gradcheck::{assert_all_touched, check_module};
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use cobev_model::centerpoint_head::{CenterPointHead, HeadOutput};
 use cobev_model::config::HeadConfig;
+use cobev_model::head::centerpoint_head::{CenterPointHead, HeadOutput};
 use cobev_model::nn::CountParams;
 use cobev_ops::gradcheck::seeded_randn;
 

@@ -13,7 +13,7 @@ use cobev_data::frames::{rigid, rot_y, rot_z, CameraCalib, Vec3};
 use cobev_model::batch::Batch;
 use cobev_model::config::{DetectorConfig, FusionMethod, LiftingMode};
 use cobev_model::detector::{parameter_table, varmap_table, Detector};
-use cobev_model::lifting_geometry::LiftingCamera;
+use cobev_model::lifting::lifting_geometry::LiftingCamera;
 use cobev_model::nn::CountParams;
 use nalgebra::Matrix3;
 

@@ -15,9 +15,9 @@ use cobev_data::frames::transform_point;
 use cobev_data::sample::{DepthSource, Sample, SampleOptions};
 use cobev_model::batch::{Batch, SampleAugmentation};
 use cobev_model::config::DetectorConfig;
-use cobev_model::depth_height_supervision::NO_TARGET;
-use cobev_model::frustum::Frustum;
-use cobev_model::lifting_geometry::LiftingTransform;
+use cobev_model::lifting::depth_height_supervision::NO_TARGET;
+use cobev_model::lifting::frustum::Frustum;
+use cobev_model::lifting::lifting_geometry::LiftingTransform;
 use cobev_synth::config::SynthConfig;
 use nalgebra::Vector2;
 
@@ -152,8 +152,11 @@ fn each_point_targets_its_nearest_ray_and_lifts_back_onto_itself() {
                 let hb = t.height_bins[cell];
                 let h = base.calib.ground().signed_distance(&pc);
                 let hr = (cfg.frustum.height.min, cfg.frustum.height.max);
-                let want_bin =
-                    cobev_model::depth_height_supervision::nearest_bin(&frustum.height, h, hr);
+                let want_bin = cobev_model::lifting::depth_height_supervision::nearest_bin(
+                    &frustum.height,
+                    h,
+                    hr,
+                );
                 assert_eq!(
                     hb,
                     want_bin.map_or(NO_TARGET, |b| b as i32),

@@ -6,17 +6,19 @@ use crate::module_gradcheck::{assert_all_touched, check_module};
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use cobev_data::frames::{EgoBox, Vec3};
-use cobev_model::bev_distillation::{
+use cobev_model::config::{DetectorConfig, GridConfig};
+use cobev_model::distillation::bev_distillation::{
     decode_row, decoded_bev_iou, distillation_loss, foreground_mask, masked_mse,
     quality_focal_loss, response_loss, smooth_l1, BevLevels, DistillAdapter, DistillConfig,
     DistillInputs,
 };
-use cobev_model::centerpoint_head::{HeadOutput, TaskOutput};
-use cobev_model::config::{DetectorConfig, GridConfig};
-use cobev_model::decode::{decode_task, DecodeSpec};
-use cobev_model::lidar_branch::{LidarBranchConfig, LidarEncoder, LidarVoxelizer, VOXEL_FEATURES};
-use cobev_model::losses::detection_loss;
-use cobev_model::targets::{box_code, build_targets, GtObject, TargetSpec, Targets};
+use cobev_model::distillation::lidar_branch::{
+    LidarBranchConfig, LidarEncoder, LidarVoxelizer, VOXEL_FEATURES,
+};
+use cobev_model::head::centerpoint_head::{HeadOutput, TaskOutput};
+use cobev_model::head::decode::{decode_task, DecodeSpec};
+use cobev_model::head::losses::detection_loss;
+use cobev_model::head::targets::{box_code, build_targets, GtObject, TargetSpec, Targets};
 use cobev_model::Convention;
 use cobev_ops::gradcheck::{check_gradients, seeded_randn, seeded_uniform, GradCheckConfig};
 
@@ -754,7 +756,7 @@ fn lidar_points_land_in_the_camera_bev_cell() {
     };
     for conv in [Convention::Paper, Convention::Reference] {
         let vox = LidarVoxelizer::new(&cfg.grid, &lc, conv);
-        let cam = cobev_model::partial_pillar_pooling::VoxelGrid::new(&cfg.grid, conv);
+        let cam = cobev_model::bev::partial_pillar_pooling::VoxelGrid::new(&cfg.grid, conv);
         assert_eq!(vox.dims(), [32, 32, 8]);
         let pts: Vec<[f32; 4]> = (0..200)
             .map(|i| {

@@ -6,18 +6,18 @@ use candle_core::Module;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use cobev_data::frames::{EgoBox, Vec3};
-use cobev_model::bev_distillation::{
+use cobev_model::bev::bev_encoder::BevEncoder;
+use cobev_model::config::{BevEncoderConfig, DetectorConfig, HeadConfig};
+use cobev_model::distillation::bev_distillation::{
     distillation_loss, DistillAdapter, DistillConfig, DistillInputs,
 };
-use cobev_model::bev_encoder::BevEncoder;
-use cobev_model::centerpoint_head::{CenterPointHead, HeadOutput};
-use cobev_model::config::{BevEncoderConfig, DetectorConfig, HeadConfig};
-use cobev_model::lidar_branch::LidarBranchConfig;
-use cobev_model::losses::detection_loss;
+use cobev_model::distillation::lidar_branch::LidarBranchConfig;
+use cobev_model::distillation::teacher::{student_levels, BevDetector, Teacher};
+use cobev_model::distillation::teacher::{BevFuser, TeacherConfig};
+use cobev_model::head::centerpoint_head::{CenterPointHead, HeadOutput};
+use cobev_model::head::losses::detection_loss;
+use cobev_model::head::targets::{build_targets, GtObject, TargetSpec};
 use cobev_model::nn::{Conv2d, Conv2dConfig};
-use cobev_model::targets::{build_targets, GtObject, TargetSpec};
-use cobev_model::teacher::{student_levels, BevDetector, Teacher};
-use cobev_model::teacher::{BevFuser, TeacherConfig};
 use cobev_ops::gradcheck::seeded_randn;
 
 #[test]

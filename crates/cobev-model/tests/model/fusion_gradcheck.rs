@@ -5,10 +5,10 @@
 
 use candle_core::ModuleT;
 use candle_core::{Result, Tensor};
-use cobev_model::cfs::{Cfs3d, CfsFusion};
+use cobev_model::bev::cfs::{Cfs3d, CfsFusion};
+use cobev_model::bev::fusion::Fusion;
+use cobev_model::bev::volume_reduction::VolumeReduce;
 use cobev_model::config::{CfsVariant, FusionConfig, FusionMethod};
-use cobev_model::fusion::Fusion;
-use cobev_model::volume_reduction::VolumeReduce;
 use cobev_ops::gradcheck::{
     check_module_gradients, seeded_randn, GradCheckConfig, GradCheckReport,
 };

@@ -7,12 +7,12 @@ use crate::common::*;
 use candle_core::ModuleT;
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use cobev_model::cfs::{Cfs3d, CfsFusion};
+use cobev_model::bev::cfs::{Cfs3d, CfsFusion};
+use cobev_model::bev::fusion::{Fusion, VisFuser};
+use cobev_model::bev::volume_reduction::VolumeReduce;
 use cobev_model::config::{CfsVariant, FusionConfig, FusionMethod};
-use cobev_model::fusion::{Fusion, VisFuser};
 use cobev_model::nn::weights::{load_tensors, LoadOptions};
 use cobev_model::nn::CountParams;
-use cobev_model::volume_reduction::VolumeReduce;
 
 const TOL: f64 = 1e-4;
 

@@ -8,8 +8,10 @@ use candle_core::Tensor;
 use cobev_data::augment::{BdaParams, IdaParams};
 use cobev_data::frames::{CameraCalib, Mat4};
 use cobev_data::{dair, rope3d};
-use cobev_model::lifting_geometry::{lift_depth, lift_height, LiftingCamera, LiftingTransform};
-use cobev_model::partial_pillar_pooling::LiftingPlanner;
+use cobev_model::bev::partial_pillar_pooling::LiftingPlanner;
+use cobev_model::lifting::lifting_geometry::{
+    lift_depth, lift_height, LiftingCamera, LiftingTransform,
+};
 use cobev_model::Convention;
 use cobev_ops::voxel_pooling::DROPPED;
 use serde_json::Value;

@@ -3,7 +3,7 @@
 
 use candle_core::Device;
 use cobev_model::config::{ChannelOrder, ImageConfig};
-use cobev_model::image_norm::{image_tensor, normalize_rgb};
+use cobev_model::image::image_norm::{image_tensor, normalize_rgb};
 
 #[test]
 fn rgb_becomes_normalised_bgr() {

@@ -19,7 +19,7 @@ use cobev_data::frames::transform_point;
 use cobev_data::sample::SampleOptions;
 use cobev_model::batch::{Batch, SampleAugmentation};
 use cobev_model::config::DetectorConfig;
-use cobev_model::lifting_geometry::LiftingTransform;
+use cobev_model::lifting::lifting_geometry::LiftingTransform;
 use cobev_synth::config::SynthConfig;
 use nalgebra::Vector2;
 

@@ -3,10 +3,10 @@
 
 use candle_core::{DType, Device, Tensor};
 use cobev_data::frames::{EgoBox, Vec3};
-use cobev_model::centerpoint_head::{HeadOutput, TaskOutput};
 use cobev_model::config::{DetectorConfig, LossConfig};
-use cobev_model::losses::{box_l1_loss, detection_loss, heatmap_loss};
-use cobev_model::targets::{build_targets, GtObject, TargetSpec, Targets};
+use cobev_model::head::centerpoint_head::{HeadOutput, TaskOutput};
+use cobev_model::head::losses::{box_l1_loss, detection_loss, heatmap_loss};
+use cobev_model::head::targets::{build_targets, GtObject, TargetSpec, Targets};
 use cobev_ops::gradcheck::{check_gradients, seeded_randn, seeded_uniform, GradCheckConfig};
 
 fn small_cfg() -> DetectorConfig {

@@ -5,7 +5,7 @@
 use crate::module_gradcheck::{assert_all_touched, check_module};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use cobev_model::neck::{SecondFpn, SecondFpnConfig};
+use cobev_model::image::neck::{SecondFpn, SecondFpnConfig};
 use cobev_model::nn::{BatchNormConfig, CountParams};
 use cobev_ops::gradcheck::seeded_randn;
 

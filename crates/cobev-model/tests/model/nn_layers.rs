@@ -6,7 +6,7 @@
 use crate::module_gradcheck::{assert_all_touched, check_module};
 use candle_core::{DType, Device, Module, ModuleT, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
-use cobev_model::camera_aware_hybrid_lifting::{Aspp, Mlp, SeLayer};
+use cobev_model::lifting::camera_aware_hybrid_lifting::{Aspp, Mlp, SeLayer};
 use cobev_model::nn::weights::{load_tensors, LoadOptions, WeightsError};
 use cobev_model::nn::{
     BatchNorm, BatchNormConfig, Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig,

@@ -7,12 +7,12 @@ use cobev_data::frames::{
     image_extent, rigid, rot_y, rot_z, wrap_angle, CameraCalib, EgoBox, Vec3,
 };
 use cobev_data::kitti::{format_labels, parse_labels, Precision};
-use cobev_model::centerpoint_head::{HeadOutput, TaskOutput};
 use cobev_model::config::{BoxConvention, DetectorConfig};
-use cobev_model::decode::{
+use cobev_model::head::centerpoint_head::{HeadOutput, TaskOutput};
+use cobev_model::head::decode::{
     circle_nms, decode, to_kitti, Box2d, DecodeSpec, Detection, KittiExport,
 };
-use cobev_model::targets::{build_targets, GtObject, TargetSpec, Targets};
+use cobev_model::head::targets::{build_targets, GtObject, TargetSpec, Targets};
 use nalgebra::Matrix3;
 
 /// The R50 reference grid: 0.8 m cells, 128 × 128, head voxel 0.2 m with out_size_factor 4.

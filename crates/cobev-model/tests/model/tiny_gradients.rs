@@ -10,8 +10,8 @@ use cobev_data::frames::{rigid, rot_y, rot_z, CameraCalib, EgoBox, Vec3};
 use cobev_model::batch::Batch;
 use cobev_model::config::DetectorConfig;
 use cobev_model::detector::Detector;
-use cobev_model::lifting_geometry::LiftingCamera;
-use cobev_model::targets::GtObject;
+use cobev_model::head::targets::GtObject;
+use cobev_model::lifting::lifting_geometry::LiftingCamera;
 use nalgebra::Matrix3;
 
 fn camera() -> CameraCalib {

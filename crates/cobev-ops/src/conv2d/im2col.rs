@@ -8,7 +8,7 @@
 //! a group's rows are contiguous and the weight `[O, C/g, kh, kw]` is the GEMM's row-major A.
 
 use super::gemm::Float;
-use super::kernels::Geom;
+use super::geom::Geom;
 
 /// For kernel column `j`: the output columns `ox` whose tap lands inside the input row
 /// (`0 ≤ ox·sw + j·dw − pw < w`), as the half-open range `lo..hi` (clipped to the output width),

@@ -14,7 +14,7 @@ use cobev_model::config::{
     nuscenes_tasks, BoxConvention, CfsVariant, ChannelOrder, DetectorConfig, FusionMethod,
     LiftingMode,
 };
-use cobev_model::frustum::{DepthBins, Frustum, HeightBins};
+use cobev_model::lifting::frustum::{DepthBins, Frustum, HeightBins};
 use cobev_model::vocabulary::Convention;
 use serde_json::Value;
 

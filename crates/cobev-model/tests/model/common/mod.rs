@@ -61,10 +61,10 @@ pub fn arr3(v: &serde_json::Value) -> [f64; 3] {
 pub fn fixture_configs(
     meta: &serde_json::Value,
 ) -> (
-    cobev_model::frustum::FrustumConfig,
+    cobev_model::lifting::frustum::FrustumConfig,
     cobev_model::config::GridConfig,
 ) {
-    use cobev_model::frustum::{DepthBins, FrustumConfig, HeightBins};
+    use cobev_model::lifting::frustum::{DepthBins, FrustumConfig, HeightBins};
     let c = &meta["config"];
     let [dmin, dmax, dstep] = arr3(&c["d_bound"]);
     let [hmin, hmax, hn] = arr3(&c["height_bound"]);

@@ -1,12 +1,12 @@
 //! BEV feature distillation (paper §III-D, Eqs. `loss_low`, `loss_high`, `loss_response`, and
-//! Appendix B's total loss): a frozen LiDAR + camera teacher ([`crate::teacher`]) supervises the
+//! Appendix B's total loss): a frozen LiDAR + camera teacher ([`crate::distillation::teacher`]) supervises the
 //! camera-only student at three levels. Nothing here runs at inference: the adapter and the
 //! teacher are training-only and never exported.
 //!
 //! Definitions (`docs/distillation.md` explains the choices):
 //! * **Foreground mask M** `[B, 1, Y, X]` ([`foreground_mask`]), following MonoDistill: one
 //!   Gaussian per ground-truth box on the BEV grid, max-combined over boxes of every class. The
-//!   Gaussians are exactly the CenterPoint heatmap's (`crate::targets`: the box's centre cell,
+//!   Gaussians are exactly the CenterPoint heatmap's (`crate::head::targets`: the box's centre cell,
 //!   radius `max(min_radius, gaussian_radius(l, w, overlap))`, σ = (2r + 1)/6), drawn with the
 //!   distillation's own `mask_overlap` / `mask_min_radius`; M is 1 at every box's centre cell.
 //! * **Low level**: the BEV map entering the BEV encoder — the student's volume-reduced camera
@@ -31,11 +31,11 @@ use candle_nn::{VarBuilder, VarMap};
 use cobev_data::footprint::{bev_iou, Footprint};
 use serde::{Deserialize, Serialize};
 
-use crate::centerpoint_head::HeadOutput;
 use crate::config::LossConfig;
-use crate::losses::DetectionLoss;
+use crate::head::centerpoint_head::HeadOutput;
+use crate::head::losses::DetectionLoss;
+use crate::head::targets::{box_from_code, build_targets, GtObject, TargetSpec, Targets};
 use crate::nn::{Conv2d, Conv2dConfig, CountParams};
-use crate::targets::{box_from_code, build_targets, GtObject, TargetSpec, Targets};
 use crate::vocabulary::{in_range, in_range_f64, ConfigError};
 
 /// The `distill` section of a student config.
@@ -271,7 +271,7 @@ pub fn quality_focal_loss(x: &Tensor, y: &Tensor, beta: f64) -> Result<Tensor> {
 /// The box `(x, y, z_centre, dx, dy, dz, yaw)` of a regression row in the targets' code layout
 /// `(Δx, Δy, z, ln dx, ln dy, ln dz, sin, cos, …)` at map cell (col, row): mmdet3d's
 /// `CenterPointBBoxCoder.decode` for one cell, in f32 (the same arithmetic as
-/// `crate::decode::decode_task`; a test holds them together).
+/// `crate::head::decode::decode_task`; a test holds them together).
 pub fn decode_row(row: &[f32], col: usize, line: usize, spec: &TargetSpec) -> [f32; 7] {
     let osf = spec.out_size_factor as f32;
     [
@@ -328,7 +328,7 @@ struct Positives {
     targets: Vec<Vec<f32>>,
 }
 
-fn positives(t: &crate::targets::TaskTargets, targets: &Targets) -> Positives {
+fn positives(t: &crate::head::targets::TaskTargets, targets: &Targets) -> Positives {
     let (m, hw, w, code) = (
         targets.max_objs,
         targets.map_h * targets.map_w,

@@ -4,7 +4,7 @@
 //!
 //! | [`FusionMethod`] | module (reference name) | what it does |
 //! |---|---|---|
-//! | `Cfs` | [`CfsFusion`] (`CFSFusion`, `cbam`) | the paper's CFS, [`crate::cfs`] |
+//! | `Cfs` | [`CfsFusion`] (`CFSFusion`, `cbam`) | the paper's CFS, [`crate::bev::cfs`] |
 //! | `Add` | [`AddFuser`] (`AddFuser`, `add`) | volume_reduce(D + H), no encoders |
 //! | `Concat` | [`CatFuser`] (`CatFuser`, `cat`) | volume_reduce_light(cat[D, H]) |
 //! | `Ca3d` | [`ChannelFusion`] (`ChannelFusion`, `channel`) | one weight per channel from the 3-D average pool |
@@ -23,11 +23,11 @@ use candle_core::{Module, ModuleT, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use cobev_ops::relu::relu;
 
-use crate::cfs::{blend, CfsFusion, Encoder3d, SpatialGate3d};
+use crate::bev::cfs::{blend, CfsFusion, Encoder3d, SpatialGate3d};
+use crate::bev::volume_reduction::VolumeReduce;
 use crate::config::{FusionConfig, FusionMethod};
 use crate::nn::conv3d::Conv3d;
 use crate::nn::{BatchNorm, BatchNormConfig, CountParams};
-use crate::volume_reduction::VolumeReduce;
 
 /// `volume_reduce(D + H)`.
 #[derive(Debug, Clone)]

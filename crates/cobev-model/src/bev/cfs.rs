@@ -8,7 +8,7 @@
 //!    and `G` a 7×7×7 convolution (+ BN, as the code), `F² = a₂ ⊙ F̂_d + (1 − a₂) ⊙ F̂_h`.
 //! 3. **Output**: `F_bev = G_fuse(F¹ + F²)` ([`CfsVariant::Paper`], the skip connection the
 //!    paper describes) or `G_fuse(F²)` ([`CfsVariant::Reference`], what `CFS3d` returns). G_fuse
-//!    is the volume reduction ([`crate::volume_reduction`]).
+//!    is the volume reduction ([`crate::bev::volume_reduction`]).
 //!
 //! Shared by both variants, following the released code where the paper is silent
 //! (`docs/paper-vs-reference.md`):
@@ -27,17 +27,17 @@ use candle_core::{Module, ModuleT, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use cobev_ops::relu::relu;
 
+use crate::bev::volume_reduction::VolumeReduce;
 use crate::config::CfsVariant;
 use crate::nn::conv3d::Conv3d;
 use crate::nn::{BatchNorm, BatchNormConfig, CountParams};
-use crate::volume_reduction::VolumeReduce;
 
 /// `w ⊙ d + (1 − w) ⊙ h` with `w` broadcast (per channel or per voxel), as the reference writes it.
 pub fn blend(w: &Tensor, d: &Tensor, h: &Tensor) -> Result<Tensor> {
     w.broadcast_mul(d)? + w.affine(-1.0, 1.0)?.broadcast_mul(h)?
 }
 
-/// The 7³ volume encoder of CFS (and of the other fusers, `crate::fusion`): Conv3d (no bias, `.0`) → BN3d(eps 1e-3, momentum 0.01,
+/// The 7³ volume encoder of CFS (and of the other fusers, `crate::bev::fusion`): Conv3d (no bias, `.0`) → BN3d(eps 1e-3, momentum 0.01,
 /// `.1`) → ReLU.
 #[derive(Debug, Clone)]
 pub struct Encoder3d {

@@ -2,7 +2,7 @@
 //! `DepthHeightNet` in `lss_fpn_hd3d.py`; architecture.md §2).
 //!
 //! From the neck feature `x` and the 27-d camera vector `m` (geometry.md §8, built by
-//! [`crate::lifting_geometry::LiftingCamera::camera_vector`]):
+//! [`crate::lifting::lifting_geometry::LiftingCamera::camera_vector`]):
 //! 1. `reduce_conv`: Conv3×3 (bias) → BN → ReLU gives x′;
 //! 2. `bn`: BatchNorm1d(27) on m; three `Mlp`s (Linear 27→mid, ReLU, Linear mid→mid):
 //!    `context_mlp`, `height_mlp`, `depth_mlp`;
@@ -17,16 +17,17 @@
 //! HeightNet), with the same parameter names. Softmaxes run over dim 1 with
 //! `candle_nn::ops::softmax` (`softmax_last_dim` has no gradient in candle 0.11).
 
-use crate::backbone::BasicBlock;
-use crate::config::LiftingMode;
-use crate::lifting_geometry::LiftingCamera;
+use crate::image::backbone::BasicBlock;
+use crate::lifting::lifting_geometry::LiftingCamera;
 use crate::nn::{
     BatchNorm, BatchNormConfig, Conv2d, Conv2dConfig, ConvInit, CountParams, DeformConv2dPack,
     Dropout,
 };
+use crate::vocabulary::{in_range, ConfigError};
 use candle_core::{bail, DType, Device, Module, ModuleT, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use cobev_ops::relu::relu;
+use serde::{Deserialize, Serialize};
 
 /// Length of the camera vector (geometry.md §8).
 pub const CAMERA_VECTOR_LEN: usize = 27;
@@ -621,5 +622,101 @@ impl DepthHeightNet {
 impl CountParams for DepthHeightNet {
     fn num_params(&self) -> usize {
         self.param_breakdown().iter().map(|(_, n)| n).sum()
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Config
+// ---------------------------------------------------------------------------------------------
+
+/// Which view transformation lifts the image features (paper Tab. "lifting" ablation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum LiftingMode {
+    /// CoBEV: depth and height branches, fused in 3D.
+    #[default]
+    Hybrid,
+    /// BEVDepth-like: only the depth branch, pooled into a full pillar; no fusion.
+    DepthOnly,
+    /// BEVHeight-like: only the height branch, pooled into a full pillar; no fusion.
+    HeightOnly,
+}
+
+impl LiftingMode {
+    pub fn has_depth(self) -> bool {
+        matches!(self, LiftingMode::Hybrid | LiftingMode::DepthOnly)
+    }
+    pub fn has_height(self) -> bool {
+        matches!(self, LiftingMode::Hybrid | LiftingMode::HeightOnly)
+    }
+}
+
+/// The camera-aware hybrid lifting's network side (its bins live in [`FrustumConfig`](crate::lifting::frustum::FrustumConfig)).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LiftingConfig {
+    pub mode: LiftingMode,
+    /// Context (and BEV) channels C.
+    pub context_channels: usize,
+    /// DepthHeightNet's mid channels (its input is the image neck's output).
+    pub mid_channels: usize,
+    /// Dropout probability after each ASPP (the reference's 0.5; active in training only).
+    pub aspp_dropout: f64,
+    /// How the 27-d camera vector is normalised before the camera-aware MLPs.
+    #[serde(default, skip_serializing_if = "CameraNorm::is_batch")]
+    pub camera_norm: CameraNorm,
+}
+
+/// The normalisation of the camera vector (DepthHeightNet's `bn`, a BatchNorm1d(27)).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CameraNorm {
+    /// The reference's BatchNorm1d, batch statistics in training. On the small batches of a CPU
+    /// run, drawn from a few fixed cameras, those statistics are degenerate (a camera repeated
+    /// across the batch has zero variance) and far from the running ones used at inference.
+    #[default]
+    Batch,
+    /// The same layer in eval mode throughout, its statistics set once from the training set's
+    /// camera vectors before training (a fixed standardisation: training and inference agree).
+    Frozen,
+}
+
+impl CameraNorm {
+    pub fn is_batch(&self) -> bool {
+        *self == CameraNorm::Batch
+    }
+}
+
+impl Default for LiftingConfig {
+    fn default() -> Self {
+        LiftingConfig {
+            mode: LiftingMode::Hybrid,
+            context_channels: 80,
+            mid_channels: 512,
+            aspp_dropout: 0.5,
+            camera_norm: CameraNorm::Batch,
+        }
+    }
+}
+
+impl LiftingConfig {
+    pub(crate) fn validate(&self) -> std::result::Result<(), ConfigError> {
+        in_range("context_channels", self.context_channels, 1, 1024)?;
+        in_range("mid_channels", self.mid_channels, 1, 4096)?;
+        if self.mid_channels & 3 != 0 {
+            return Err(ConfigError::new(
+                "mid_channels",
+                self.mid_channels,
+                "a multiple of 4 (the DCN has 4 groups)",
+            ));
+        }
+        if !(0.0..1.0).contains(&self.aspp_dropout) {
+            return Err(ConfigError::new(
+                "aspp_dropout",
+                self.aspp_dropout,
+                "a probability in [0, 1)",
+            ));
+        }
+        Ok(())
     }
 }

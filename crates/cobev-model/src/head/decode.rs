@@ -21,9 +21,9 @@ use cobev_data::dair::{alpha_bevheight, RyConvention};
 use cobev_data::frames::{image_extent, transform_point, CameraCalib, EgoBox, Vec3};
 use cobev_data::kitti::KittiObject;
 
-use crate::centerpoint_head::{HeadOutput, TaskOutput};
 use crate::config::{BoxConvention, DetectorConfig};
-use crate::targets::box_from_code;
+use crate::head::centerpoint_head::{HeadOutput, TaskOutput};
+use crate::head::targets::box_from_code;
 
 /// Decoding settings (from [`DetectorConfig`]).
 #[derive(Debug, Clone, PartialEq)]

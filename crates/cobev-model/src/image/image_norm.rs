@@ -7,8 +7,9 @@
 //! mmcv computes `(x − mean) · (1/std)` in float32; this does the same arithmetic in f64 and
 //! rounds once, which differs from it by at most 1 ulp.
 
-use crate::config::{ChannelOrder, ImageConfig};
+use crate::vocabulary::{check_pos, in_range_f64, ConfigError};
 use candle_core::{bail, Device, Result, Tensor};
+use serde::{Deserialize, Serialize};
 
 /// Interleaved RGB `u8` pixels (`width·height·3`, row-major, as `image::RgbImage::as_raw`) →
 /// normalised CHW f32 in the configured channel order.
@@ -63,4 +64,50 @@ pub fn image_tensor(
         (3, height, width),
         device,
     )
+}
+
+// ---------------------------------------------------------------------------------------------
+// Config
+// ---------------------------------------------------------------------------------------------
+
+/// Channel order of the normalised network input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ChannelOrder {
+    /// mmcv `imnormalize(to_rgb=True)` on an RGB image: the network sees B, G, R
+    /// (geometry.md §2 item 3). Required for reference weights.
+    #[default]
+    Bgr,
+    Rgb,
+}
+
+/// Normalisation of the network input (its size and stride live in [`FrustumConfig`](crate::lifting::frustum::FrustumConfig)).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ImageConfig {
+    /// Per-channel mean and std, indexed by the channel *position* of the network input
+    /// (after the channel reordering), as mmcv applies them.
+    pub mean: [f64; 3],
+    pub std: [f64; 3],
+    pub channel_order: ChannelOrder,
+}
+
+impl Default for ImageConfig {
+    fn default() -> Self {
+        ImageConfig {
+            mean: [123.675, 116.28, 103.53],
+            std: [58.395, 57.12, 57.375],
+            channel_order: ChannelOrder::Bgr,
+        }
+    }
+}
+
+impl ImageConfig {
+    pub(crate) fn validate(&self) -> std::result::Result<(), ConfigError> {
+        for i in 0..3 {
+            in_range_f64(&format!("mean[{i}]"), self.mean[i], -1e4, 1e4)?;
+            check_pos(&format!("std[{i}]"), self.std[i], 1e4)?;
+        }
+        Ok(())
+    }
 }

@@ -199,7 +199,7 @@ impl CountParams for SeparateHead {
 }
 
 /// mmdet3d `CenterHead` (its network part; targets, loss and decoding live in
-/// [`crate::targets`], [`crate::losses`], [`crate::decode`]).
+/// [`crate::head::targets`], [`crate::head::losses`], [`crate::head::decode`]).
 #[derive(Debug, Clone)]
 pub struct CenterPointHead {
     pub shared_conv: ConvModule,

@@ -15,10 +15,12 @@
 
 use crate::nn::weights::{load_tensors, LoadOptions, WeightsError, WeightsReport};
 use crate::nn::{BatchNorm, BatchNormConfig, Conv2d, Conv2dConfig, ConvInit, CountParams};
+use crate::vocabulary::{in_range, ConfigError};
 use candle_core::{bail, Device, Module, ModuleT, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use cobev_ops::maxpool::{max_pool2d, MaxPool2dConfig};
 use cobev_ops::relu::relu;
+use serde::{Deserialize, Serialize};
 use std::path::Path;
 
 /// Residual block type.
@@ -633,4 +635,94 @@ pub fn load_torchvision_weights(
         ..LoadOptions::default()
     };
     load_tensors(varmap, &tensors, &opts, &path.display().to_string())
+}
+
+// ---------------------------------------------------------------------------------------------
+// Config
+// ---------------------------------------------------------------------------------------------
+
+/// The image backbone (mmdet `ResNet`, pytorch style).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ImageBackboneConfig {
+    /// ResNet depth: 18, 34, 50, 101 or 152.
+    pub depth: usize,
+    /// mmdet `frozen_stages`: −1 freezes nothing, 0 the stem (conv1 + bn1), k also layer1..k.
+    pub frozen_stages: i32,
+    /// Keep every BatchNorm in eval mode during training.
+    pub norm_eval: bool,
+    /// Planes of the stem and of stage 1 (stage i has `width·2^i`): 64 as in torchvision,
+    /// whose weights need it; narrower trunks are cheaper to train from scratch.
+    #[serde(default = "default_width", skip_serializing_if = "is_default_width")]
+    pub width: usize,
+    /// torchvision ResNet weights (`.pth` as torchvision publishes them, or converted
+    /// `.safetensors`) loaded into the backbone before training. Without them nothing is
+    /// frozen: `frozen_stages` applies only to pretrained weights (freezing a random stem
+    /// would keep it random).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pretrained: Option<std::path::PathBuf>,
+}
+
+impl Default for ImageBackboneConfig {
+    fn default() -> Self {
+        ImageBackboneConfig {
+            depth: 101,
+            frozen_stages: 0,
+            norm_eval: false,
+            width: default_width(),
+            pretrained: None,
+        }
+    }
+}
+
+fn default_width() -> usize {
+    64
+}
+
+fn is_default_width(w: &usize) -> bool {
+    *w == default_width()
+}
+
+impl ImageBackboneConfig {
+    /// The stages actually frozen: `frozen_stages` with pretrained weights, none (−1) without.
+    pub fn effective_frozen_stages(&self) -> i32 {
+        if self.pretrained.is_some() {
+            self.frozen_stages
+        } else {
+            -1
+        }
+    }
+
+    /// Channels of C2..C5.
+    pub fn stage_channels(&self) -> [usize; 4] {
+        let e = if self.depth >= 50 { 4 } else { 1 };
+        let w = self.width;
+        [w * e, 2 * w * e, 4 * w * e, 8 * w * e]
+    }
+
+    pub(crate) fn validate(&self) -> std::result::Result<(), ConfigError> {
+        if ![18, 34, 50, 101, 152].contains(&self.depth) {
+            return Err(ConfigError::new(
+                "depth",
+                self.depth.to_string(),
+                "one of 18, 34, 50, 101, 152",
+            ));
+        }
+        if !(-1..=4).contains(&self.frozen_stages) {
+            return Err(ConfigError::new(
+                "frozen_stages",
+                self.frozen_stages.to_string(),
+                "an integer in [-1, 4]",
+            ));
+        }
+        in_range("width", self.width, 4, 256)?;
+        if self.pretrained.is_some() && self.width != default_width() {
+            return Err(ConfigError::new(
+                "width",
+                self.width.to_string(),
+                "64 with `pretrained` (torchvision's ResNets are 64 wide)",
+            ));
+        }
+        Ok(())
+    }
 }

@@ -31,11 +31,11 @@ use cobev_data::pcd::Point;
 use cobev_ops::conv3d::Conv3dConfig;
 use serde::{Deserialize, Serialize};
 
-use crate::centerpoint_head::ConvModule;
+use crate::bev::partial_pillar_pooling::VoxelGrid;
 use crate::config::GridConfig;
+use crate::head::centerpoint_head::ConvModule;
 use crate::nn::conv3d::Conv3d;
 use crate::nn::{BatchNorm, BatchNormConfig, CountParams};
-use crate::partial_pillar_pooling::VoxelGrid;
 use crate::vocabulary::{in_range, in_range_f64, ConfigError, Convention};
 
 /// Number of features [`LidarVoxelizer`] writes per voxel.

@@ -24,8 +24,8 @@
 use candle_core::{bail, Result, Tensor};
 use cobev_data::frames::{transform_point, Vec3};
 
-use crate::frustum::{Frustum, FrustumConfig};
-use crate::lifting_geometry::LiftingCamera;
+use crate::lifting::frustum::{Frustum, FrustumConfig};
+use crate::lifting::lifting_geometry::LiftingCamera;
 
 /// No target in this cell.
 pub const NO_TARGET: i32 = -1;

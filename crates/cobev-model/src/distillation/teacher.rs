@@ -6,7 +6,7 @@
 //!
 //! * camera branch: the student's, unchanged (image backbone and neck, camera-aware hybrid
 //!   lifting, partial-pillar pooling, CFS, volume reduction) → camera BEV map `[B, C, Y, X]`;
-//! * LiDAR branch ([`crate::lidar_branch`]) → LiDAR BEV map `[B, C_L, Y, X]` on the same cells;
+//! * LiDAR branch ([`crate::distillation::lidar_branch`]) → LiDAR BEV map `[B, C_L, Y, X]` on the same cells;
 //! * fusion layer [`BevFuser`] (`fuser.0`, `fuser.1`): Conv 3×3 (C + C_L → C, no bias) + BN +
 //!   ReLU, then Conv 3×3 (C → C, no bias) + BN + ReLU on `cat[camera, LiDAR]` — the fused map
 //!   has the camera map's shape and is the teacher's *low-level* feature;
@@ -23,11 +23,11 @@ use cobev_data::pcd::Point;
 use serde::{Deserialize, Serialize};
 
 use crate::batch::Batch;
-use crate::bev_distillation::BevLevels;
-use crate::centerpoint_head::{ConvModule, HeadOutput};
 use crate::config::GridConfig;
 use crate::detector::Detector;
-use crate::lidar_branch::{LidarBranchConfig, LidarEncoder, LidarVoxelizer};
+use crate::distillation::bev_distillation::BevLevels;
+use crate::distillation::lidar_branch::{LidarBranchConfig, LidarEncoder, LidarVoxelizer};
+use crate::head::centerpoint_head::{ConvModule, HeadOutput};
 use crate::nn::CountParams;
 use crate::vocabulary::{in_range, ConfigError, Convention};
 

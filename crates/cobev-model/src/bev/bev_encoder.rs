@@ -10,16 +10,16 @@
 //!   ConvTranspose2d with kernel = stride (no bias) + BN (eps 1e-3, momentum 0.01) + ReLU per
 //!   level, concatenated.
 //!
-//! Both reuse the image side's modules ([`crate::backbone::ResNet`], [`crate::neck::SecondFpn`]);
+//! Both reuse the image side's modules ([`crate::image::backbone::ResNet`], [`crate::image::neck::SecondFpn`]);
 //! parameter names are `trunk.conv1.weight`, `trunk.layer2.0.downsample.0.weight`,
 //! `neck.deblocks.3.0.weight`, … under the detector's `head.` prefix.
 
 use candle_core::{bail, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::backbone::{ResNet, ResNetConfig};
 use crate::config::BevEncoderConfig;
-use crate::neck::{SecondFpn, SecondFpnConfig};
+use crate::image::backbone::{ResNet, ResNetConfig};
+use crate::image::neck::{SecondFpn, SecondFpnConfig};
 use crate::nn::{BatchNormConfig, CountParams};
 
 /// The trunk's mmdet `ResNet` settings for a BEV map of `in_channels`.

@@ -14,8 +14,10 @@ use crate::nn::{
     BatchNorm, BatchNormConfig, Conv2d, Conv2dConfig, ConvInit, ConvTranspose2d,
     ConvTranspose2dConfig, CountParams,
 };
+use crate::vocabulary::{in_range, ConfigError};
 use candle_core::{bail, Module, ModuleT, Result, Tensor};
 use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
 
 /// Constructor settings of a [`SecondFpn`].
 #[derive(Debug, Clone, PartialEq)]
@@ -213,5 +215,64 @@ impl SecondFpn {
 impl CountParams for SecondFpn {
     fn num_params(&self) -> usize {
         self.deblocks.num_params()
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Config
+// ---------------------------------------------------------------------------------------------
+
+/// The image neck (mmdet3d `SECONDFPN` on C2..C5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ImageNeckConfig {
+    /// Upsample stride per input level; < 1 means a strided conv with k = s = 1/stride.
+    pub upsample_strides: Vec<f64>,
+    pub out_channels: Vec<usize>,
+}
+
+impl Default for ImageNeckConfig {
+    fn default() -> Self {
+        ImageNeckConfig {
+            upsample_strides: vec![0.25, 0.5, 1.0, 2.0],
+            out_channels: vec![128; 4],
+        }
+    }
+}
+
+impl ImageNeckConfig {
+    pub fn total_channels(&self) -> usize {
+        self.out_channels.iter().sum()
+    }
+
+    pub(crate) fn validate(&self) -> std::result::Result<(), ConfigError> {
+        if self.upsample_strides.len() != 4 {
+            return Err(ConfigError::new(
+                "upsample_strides",
+                format!("{:?}", self.upsample_strides),
+                "4 values, one per backbone stage C2..C5",
+            ));
+        }
+        if self.out_channels.len() != 4 {
+            return Err(ConfigError::new(
+                "out_channels",
+                format!("{:?}", self.out_channels),
+                "4 values, one per backbone stage C2..C5",
+            ));
+        }
+        for (i, s) in self.upsample_strides.iter().enumerate() {
+            let ok = [0.125, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0].contains(s);
+            if !ok {
+                return Err(ConfigError::new(
+                    format!("upsample_strides[{i}]"),
+                    s.to_string(),
+                    "one of 0.125, 0.25, 0.5, 1, 2, 4, 8",
+                ));
+            }
+        }
+        for (i, c) in self.out_channels.iter().enumerate() {
+            in_range(&format!("out_channels[{i}]"), *c, 1, 4096)?;
+        }
+        Ok(())
     }
 }

@@ -26,7 +26,7 @@ use cobev_data::frames::{rigid_inverse, rotation_part, CameraCalib, Mat4, Vec3};
 use nalgebra::{Matrix2, Matrix3, Vector2};
 use rayon::prelude::*;
 
-use crate::frustum::Frustum;
+use crate::lifting::frustum::Frustum;
 use crate::vocabulary::Convention;
 
 /// A camera as the lifting sees it.
@@ -322,7 +322,7 @@ pub fn dair_calib(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::frustum::FrustumConfig;
+    use crate::lifting::frustum::FrustumConfig;
     use cobev_data::frames::{project, rigid, rot_y, rot_z, transform_point};
 
     /// A camera unlike the fixtures: 4.2 m high, pitched 20° down, yawed and rolled.

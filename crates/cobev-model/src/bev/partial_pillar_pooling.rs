@@ -28,8 +28,8 @@ use cobev_ops::voxel_pooling::{voxel_pooling, PoolingPlan, DROPPED};
 use rayon::prelude::*;
 
 use crate::config::GridConfig;
-use crate::frustum::{Frustum, FrustumConfig};
-use crate::lifting_geometry::{LiftingCamera, LiftingTransform};
+use crate::lifting::frustum::{Frustum, FrustumConfig};
+use crate::lifting::lifting_geometry::{LiftingCamera, LiftingTransform};
 use crate::vocabulary::{ConfigError, Convention};
 
 /// The voxel grid ([`GridConfig`]: X and Y span the BEV plane, Z the height; Z′ = nz is the

@@ -16,9 +16,9 @@
 
 use candle_core::{bail, DType, Result, Tensor};
 
-use crate::centerpoint_head::HeadOutput;
 use crate::config::LossConfig;
-use crate::targets::{Targets, TaskTargets};
+use crate::head::centerpoint_head::HeadOutput;
+use crate::head::targets::{Targets, TaskTargets};
 
 /// The clamp of mmdet3d's `clip_sigmoid`.
 pub const CLIP_SIGMOID_EPS: f64 = 1e-4;
