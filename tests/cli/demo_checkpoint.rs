@@ -8,8 +8,8 @@
 use std::path::PathBuf;
 
 use cobev_data::classes::ClassMap;
-use cobev_data::dair::DairDataset;
 use cobev_data::dataset::Source;
+use cobev_data::formats::dair::DairDataset;
 use cobev_data::sample::SampleOptions;
 use cobev_model::batch::{Batch, SampleAugmentation};
 use cobev_model::config::DetectorConfig;

@@ -66,12 +66,12 @@ fn setup() -> Setup {
     }
 }
 
-fn det(score: f64, hwl: [f64; 3], loc: [f64; 3]) -> cobev_data::kitti::KittiObject {
+fn det(score: f64, hwl: [f64; 3], loc: [f64; 3]) -> cobev_data::formats::kitti::KittiObject {
     let row = format!(
         "Car 0 0 0 0 0 10 10 {} {} {} {} {} {} 0.5 {score}",
         hwl[0], hwl[1], hwl[2], loc[0], loc[1], loc[2]
     );
-    cobev_data::kitti::parse_labels(&row, Path::new("test.txt"))
+    cobev_data::formats::kitti::parse_labels(&row, Path::new("test.txt"))
         .unwrap()
         .remove(0)
 }
@@ -90,7 +90,7 @@ fn pairing_follows_the_centres_not_a_sort_order() {
     ];
     let mut sa = a.to_vec();
     let mut sb = b.to_vec();
-    let key = |o: &cobev_data::kitti::KittiObject| (o.l * 1e4).round() as i64;
+    let key = |o: &cobev_data::formats::kitti::KittiObject| (o.l * 1e4).round() as i64;
     sa.sort_by_key(key);
     sb.sort_by_key(key);
     assert!(
@@ -240,7 +240,7 @@ fn train_kill_resume_eval_perturb_export_infer() {
         .collect();
     assert_eq!(preds.len(), 4);
     for p in &preds {
-        let rows = cobev_data::kitti::read_labels(p).unwrap();
+        let rows = cobev_data::formats::kitti::read_labels(p).unwrap();
         assert!(rows.iter().all(|o| o.score.is_some()));
     }
     let ev2 = t.root.join("eval-range");
@@ -311,8 +311,9 @@ fn train_kill_resume_eval_perturb_export_infer() {
     let inf = t.root.join("infer");
     ok(&["infer", "--bundle", s(&bundle), s(&img), "--out", s(&inf)]);
     assert!(inf.join(format!("{first}.png")).is_file());
-    let mine = cobev_data::kitti::read_labels(inf.join(format!("{first}.txt"))).unwrap();
-    let theirs = cobev_data::kitti::read_labels(ev.join(format!("pred/{first}.txt"))).unwrap();
+    let mine = cobev_data::formats::kitti::read_labels(inf.join(format!("{first}.txt"))).unwrap();
+    let theirs =
+        cobev_data::formats::kitti::read_labels(ev.join(format!("pred/{first}.txt"))).unwrap();
     assert!(!theirs.is_empty());
     assert_eq!(mine.len(), theirs.len());
     // Paired by centre, not by sorting: equal rounded scores would order by size, and a 1e-4

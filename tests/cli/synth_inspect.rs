@@ -109,13 +109,14 @@ fn inspect_a_kitti_export_of_the_synthetic_set() {
         "--frames-per-intersection",
         "1",
     ]);
-    let ds = cobev_data::dair::DairDataset::open(&data).unwrap();
+    let ds = cobev_data::formats::dair::DairDataset::open(&data).unwrap();
     let kitti = dir.path().join("kitti");
-    let conv = cobev_data::dair::KittiConversion {
-        ry: cobev_data::dair::RyConvention::Geometric,
+    let conv = cobev_data::formats::dair::KittiConversion {
+        ry: cobev_data::formats::dair::RyConvention::Geometric,
         ..Default::default()
     };
-    cobev_data::kitti_layout::export_dair_frame(&ds, "000000", &kitti, &conv, false).unwrap();
+    cobev_data::formats::kitti_layout::export_dair_frame(&ds, "000000", &kitti, &conv, false)
+        .unwrap();
     let native = cobev(&[
         "inspect",
         d,

@@ -2,8 +2,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use cobev_data::dair::DairDataset;
 use cobev_data::dataset::Source;
+use cobev_data::formats::dair::DairDataset;
 use cobev_eval::binned::{ApSelect, BinSpec};
 use cobev_pipeline::analysis::{analyze_run, camera_heights, write_analysis};
 use cobev_pipeline::config::TrainConfig;

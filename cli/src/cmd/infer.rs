@@ -32,7 +32,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let bundle = load_bundle(&a.bundle)?;
     let calib = match &a.camera {
         Some(c) => {
-            let size = cobev_data::image_io::image_size(&a.images[0])?;
+            let size = cobev_data::formats::image_io::image_size(&a.images[0])?;
             Some(cobev_pipeline::export::camera_from_kitti(c, size)?)
         }
         None => None,

@@ -3,10 +3,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use cobev_data::classes::ClassMap;
-use cobev_data::dair::DairDataset;
 use cobev_data::dataset::Source;
-use cobev_data::kitti_layout::KittiLayout;
-use cobev_data::rope3d::Rope3dDataset;
+use cobev_data::formats::dair::DairDataset;
+use cobev_data::formats::kitti_layout::KittiLayout;
+use cobev_data::formats::rope3d::Rope3dDataset;
 use cobev_data::sample::{Sample, SampleOptions};
 
 /// Print a frame's calibration and objects and write a PNG of its boxes (image + BEV).
@@ -37,7 +37,7 @@ pub enum Format {
 pub fn open_source(root: &Path, format: Format) -> anyhow::Result<Source> {
     let format = match format {
         Format::Auto if root.join("ImageSets").is_dir() => Format::Kitti,
-        Format::Auto if root.join(cobev_data::dair::DATA_INFO).is_file() => Format::Dair,
+        Format::Auto if root.join(cobev_data::formats::dair::DATA_INFO).is_file() => Format::Dair,
         Format::Auto => Format::Rope3d,
         f => f,
     };

@@ -1,6 +1,6 @@
 use std::path::PathBuf;
 
-use cobev_data::perturb::PerturbConfig;
+use cobev_data::augmentation::perturb::PerturbConfig;
 use cobev_pipeline::config::TrainConfig;
 use cobev_pipeline::inference::InferOptions;
 use cobev_pipeline::robustness::{conditions, SweepOptions};

@@ -16,12 +16,14 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::classes::ClassMap;
-use crate::dair::{DairDataset, LabelSource};
 use crate::error::{DataError, Result};
-use crate::image_io;
-use crate::kitti_layout::KittiLayout;
-use crate::pcd::{self, Point};
-use crate::rope3d::{Rope3dDataset, Rope3dProtocol, Rope3dSplit};
+use crate::formats::dair::DairDataset;
+use crate::formats::image_io;
+use crate::formats::kitti_layout::KittiLayout;
+use crate::formats::pcd;
+use crate::formats::rope3d::{Rope3dDataset, Rope3dProtocol, Rope3dSplit};
+use crate::frames::Point;
+use crate::sample::LabelSource;
 
 use crate::sample::{ClassList, DepthSource, Sample, SampleObject, SampleOptions};
 
@@ -124,7 +126,7 @@ impl Source {
 
     fn depth_points(&self, s: &Sample, src: DepthSource) -> Result<Option<Vec<[f32; 3]>>> {
         let from_map = |path: &Path| -> Result<Vec<[f32; 3]>> {
-            let m = crate::depth_map::read_depth_png(path)?;
+            let m = crate::formats::depth_map::read_depth_png(path)?;
             m.ego_points(&s.calib, 1, path)
         };
         let from_lidar = |p: Vec<Point>| p.into_iter().map(|q| [q[0], q[1], q[2]]).collect();
@@ -414,7 +416,7 @@ impl DatasetSpec {
             DatasetFormat::Kitti => {
                 let d = KittiLayout::open(&self.root)?;
                 let ids = match (&self.split_file, self.split.as_str()) {
-                    (Some(f), _) => crate::kitti_layout::read_id_list(f)?,
+                    (Some(f), _) => crate::formats::kitti_layout::read_id_list(f)?,
                     (None, "all") => d.ids()?,
                     (None, name) => d.split(name)?,
                 };

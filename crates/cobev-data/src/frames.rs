@@ -474,6 +474,9 @@ pub fn image_extent(
     })
 }
 
+/// One LiDAR point in the frame of its cloud: x, y, z, intensity.
+pub type Point = [f32; 4];
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -11,9 +11,8 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 use crate::classes::ClassMap;
-use crate::dair::LabelSource;
+use crate::frames::Point;
 use crate::frames::{CameraCalib, EgoBox, GroundPlane};
-use crate::pcd::Point;
 
 /// The 10 nuScenes class names CoBEV/BEVHeight train on, in the reference's order (the order
 /// of the CenterPoint tasks, architecture.md).
@@ -117,6 +116,16 @@ pub enum DepthSource {
     Lidar,
     /// The depth map if the frame has one, else its LiDAR cloud if it has one, else none.
     Auto,
+}
+
+/// Which DAIR-V2X-I label folder to use. BEVHeight/CoBEV train and evaluate on `label/camera`. In configs:
+/// `"camera"` or `"virtuallidar"`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LabelSource {
+    #[default]
+    Camera,
+    VirtualLidar,
 }
 
 /// What a sample load produces.

@@ -11,8 +11,8 @@
 use std::f64::consts::PI;
 use std::time::Instant;
 
+use cobev_data::formats::kitti::{write_labels, KittiObject, Precision};
 use cobev_data::frames::{image_extent, CamBox, Vec3};
-use cobev_data::kitti::{write_labels, KittiObject, Precision};
 use cobev_eval::labels::FolderSpec;
 use cobev_eval::{evaluate, evaluate_folders, EvalConfig, FrameLabels};
 use nalgebra::Matrix3;

@@ -35,8 +35,8 @@ use crate::error::{EvalError, Result};
 use crate::evaluate::evaluate;
 use crate::kitti_ap::ClassNames;
 use crate::labels::FrameLabels;
+use cobev_data::formats::kitti::KittiObject;
 use cobev_data::frames::wrap_angle;
-use cobev_data::kitti::KittiObject;
 
 /// The substitutions, in the order of the report.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

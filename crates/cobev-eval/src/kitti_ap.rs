@@ -20,7 +20,7 @@
 //!
 //! The only intended difference is the rotated IoU, which is exact here (see [`crate::iou`]).
 
-use cobev_data::kitti::KittiObject;
+use cobev_data::formats::kitti::KittiObject;
 use rayon::prelude::*;
 
 use crate::config::{ApMetric, Difficulty, EvalConfig, Metric};

@@ -2,7 +2,7 @@
 //! folder loader with the python evaluator's file-level rules (see `data-specs/eval-json.md`
 //! and `docs/evaluation.md`).
 //!
-//! Rows are parsed by [`cobev_data::kitti::parse_labels`]; on top of it this module applies
+//! Rows are parsed by [`cobev_data::formats::kitti::parse_labels`]; on top of it this module applies
 //! what `kitti_common.get_label_anno` does to a whole file:
 //! * a file that is empty or whose first line (with its newline) is shorter than 15
 //!   characters is an empty frame — whatever follows (warned when something does);
@@ -13,8 +13,8 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 use cobev_data::error::{parse_f64, read_text, DataError};
+use cobev_data::formats::kitti::{parse_calib, parse_labels, KittiObject};
 use cobev_data::frames::{rigid, GroundPlane, Mat4};
-use cobev_data::kitti::{parse_calib, parse_labels, KittiObject};
 use nalgebra::Matrix3;
 use rayon::prelude::*;
 

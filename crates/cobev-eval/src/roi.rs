@@ -9,7 +9,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use cobev_data::kitti::KittiObject;
+use cobev_data::formats::kitti::KittiObject;
 use cobev_data::DataError;
 use image::RgbImage;
 

@@ -21,8 +21,8 @@
 use std::f64::consts::PI;
 
 use cobev_data::classes::ClassMap;
+use cobev_data::formats::kitti::KittiObject;
 use cobev_data::frames::{CamBox, GroundPlane, Vec3};
-use cobev_data::kitti::KittiObject;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{Metric, Rope3dConfig};

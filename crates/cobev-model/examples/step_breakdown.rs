@@ -11,7 +11,7 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
-use cobev_data::augment::{BdaParams, IdaParams};
+use cobev_data::augmentation::augment::{BdaParams, IdaParams};
 use cobev_data::frames::{rigid, rot_y, rot_z, CameraCalib, Vec3};
 use cobev_model::config::DetectorConfig;
 use cobev_model::detector::Detector;

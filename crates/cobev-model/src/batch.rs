@@ -2,12 +2,12 @@
 //!
 //! For each sample the ida resamples the image to the network input size (`frustum.final_dim`)
 //! and enters the lifting geometry; the bda transforms the lifted points (through the
-//! geometry) and the ground-truth boxes. Camera perturbation (`cobev_data::perturb`) is applied
+//! geometry) and the ground-truth boxes. Camera perturbation (`cobev_data::augmentation::perturb`) is applied
 //! by the data pipeline before, to the sample's image and calibration, so a perturbed sample
 //! arrives here already consistent.
 
 use candle_core::{bail, Device, Result, Tensor};
-use cobev_data::augment::{BdaParams, IdaParams};
+use cobev_data::augmentation::augment::{BdaParams, IdaParams};
 use cobev_data::sample::{ClassList, Sample};
 
 use crate::config::DetectorConfig;

@@ -139,7 +139,7 @@ mod tests {
     use super::*;
     use crate::inference::{run_inference, InferOptions};
     use crate::testutil::{open, write_dair, Oracle};
-    use cobev_data::perturb::{PerturbConfig, PerturbFactors};
+    use cobev_data::augmentation::perturb::{PerturbConfig, PerturbFactors};
 
     #[test]
     fn two_models_on_one_range_figure() {

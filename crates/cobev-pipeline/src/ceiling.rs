@@ -18,9 +18,9 @@
 //! through the detector's own KITTI export (`to_kitti`) and the benchmark's evaluator, so the
 //! number is directly comparable with a trained model's.
 
-use cobev_data::augment::BdaParams;
+use cobev_data::augmentation::augment::BdaParams;
+use cobev_data::formats::kitti::KittiObject;
 use cobev_data::frames::{transform_point, EgoBox, Vec3};
-use cobev_data::kitti::KittiObject;
 use cobev_data::sample::ClassList;
 use cobev_eval::Protocol;
 use cobev_model::batch::SampleAugmentation;

@@ -28,7 +28,7 @@
 
 use std::path::{Path, PathBuf};
 
-use cobev_data::augment::{AugmentConfig, IdaAugConfig};
+use cobev_data::augmentation::augment::{AugmentConfig, IdaAugConfig};
 use cobev_data::dataset::DatasetSpec;
 use cobev_data::DataError;
 use cobev_model::config::DetectorConfig;

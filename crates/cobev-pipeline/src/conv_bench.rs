@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use candle_core::{DType, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use cobev_data::augment::{BdaParams, IdaParams};
+use cobev_data::augmentation::augment::{BdaParams, IdaParams};
 use cobev_data::frames::{rigid, rot_y, CameraCalib, Vec3};
 use cobev_model::batch::Batch;
 use cobev_model::config::DetectorConfig;

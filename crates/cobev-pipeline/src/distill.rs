@@ -24,8 +24,8 @@ use std::sync::Arc;
 use candle_core::{DType, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use cobev_data::dataset::Dataset;
-use cobev_data::kitti::KittiObject;
-use cobev_data::pcd::Point;
+use cobev_data::formats::kitti::KittiObject;
+use cobev_data::frames::Point;
 use cobev_data::sample::Sample;
 use cobev_model::batch::{Batch, SampleAugmentation};
 use cobev_model::config::DetectorConfig;
@@ -167,7 +167,7 @@ pub struct LidarLoader {
 impl LidarLoader {
     pub fn new(
         ds: Arc<Dataset>,
-        aug: cobev_data::augment::AugmentConfig,
+        aug: cobev_data::augmentation::augment::AugmentConfig,
         model: DetectorConfig,
     ) -> Self {
         LidarLoader {
@@ -187,7 +187,7 @@ pub fn augmented_cloud(s: &mut Sample, aug: &SampleAugmentation) -> Result<Vec<P
             s.id
         ))
     })?;
-    if aug.bda == cobev_data::augment::BdaParams::IDENTITY {
+    if aug.bda == cobev_data::augmentation::augment::BdaParams::IDENTITY {
         return Ok(pts);
     }
     let mut flat: Vec<f32> = pts.iter().flatten().copied().collect();

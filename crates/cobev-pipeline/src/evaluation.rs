@@ -127,7 +127,7 @@ pub fn evaluate_in_range(
     let mut scopes = Vec::with_capacity(frames.len());
     let mut inside = Vec::with_capacity(frames.len());
     for f in frames {
-        let flag = |o: &cobev_data::kitti::KittiObject| -> Result<bool> {
+        let flag = |o: &cobev_data::formats::kitti::KittiObject| -> Result<bool> {
             Ok(band.contains(band.distance(f, &o.location)?))
         };
         let gt: Vec<bool> = f.gt.iter().map(flag).collect::<Result<_>>()?;

@@ -30,7 +30,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor, TensorId};
 use candle_nn::VarMap;
-use cobev_data::augment::BdaParams;
+use cobev_data::augmentation::augment::BdaParams;
 use cobev_data::frames::CameraCalib;
 use cobev_model::batch::SampleAugmentation;
 use cobev_model::config::DetectorConfig;
@@ -506,14 +506,14 @@ pub fn head_output_diff(
 }
 
 /// The camera of `cobev export --camera` / `cobev infer --camera`: a KITTI calib file (`P2`,
-/// and `Tr_velo_to_cam` or a `denorm` file beside it via [`cobev_data::kitti_layout`]) with the
+/// and `Tr_velo_to_cam` or a `denorm` file beside it via [`cobev_data::formats::kitti_layout`]) with the
 /// image size given, or a frame id of a dataset (its calibration and image size).
 pub fn camera_from_kitti(path: &Path, image_size: (u32, u32)) -> Result<CameraCalib> {
-    let c = cobev_data::kitti::read_calib(path)?;
+    let c = cobev_data::formats::kitti::read_calib(path)?;
     let k = c
         .k()
         .ok_or_else(|| cobev_data::DataError::invalid(path, "no P2 line"))?;
-    let ego2cam = cobev_data::kitti_layout::ego2cam_of(&c).ok_or_else(|| {
+    let ego2cam = cobev_data::formats::kitti_layout::ego2cam_of(&c).ok_or_else(|| {
         cobev_data::DataError::invalid(path, "no Tr_velo_to_cam line: the camera pose is unknown")
     })?;
     Ok(CameraCalib {
@@ -544,7 +544,7 @@ pub fn camera_of_frame(ds: &cobev_data::dataset::Dataset, id: &str) -> Result<Ca
 #[derive(Debug, Clone)]
 pub struct InferredImage {
     pub image: PathBuf,
-    pub rows: Vec<cobev_data::kitti::KittiObject>,
+    pub rows: Vec<cobev_data::formats::kitti::KittiObject>,
     pub labels: PathBuf,
     pub overlay: PathBuf,
 }
@@ -559,7 +559,7 @@ pub fn infer_images(
     out: &Path,
 ) -> Result<Vec<InferredImage>> {
     use crate::inference::{InferFrame, Predictor};
-    use cobev_data::perturb::CameraPerturbation;
+    use cobev_data::augmentation::perturb::CameraPerturbation;
     // Outputs are named by the image's file stem: two inputs with one stem would overwrite
     // each other's results.
     let mut stems: HashMap<String, &Path> = HashMap::new();
@@ -596,7 +596,7 @@ pub fn infer_images(
     std::fs::create_dir_all(out).map_err(|e| cobev_data::DataError::io(out, e))?;
     let mut written = Vec::new();
     for img_path in images {
-        let image = cobev_data::image_io::read_rgb(img_path)?;
+        let image = cobev_data::formats::image_io::read_rgb(img_path)?;
         if image.dimensions() != base.image_size {
             return Err(cobev_data::DataError::invalid(
                 img_path,
@@ -634,7 +634,11 @@ pub fn infer_images(
             .pop()
             .unwrap_or_default();
         let labels = out.join(format!("{stem}.txt"));
-        cobev_data::kitti::write_labels(&labels, &rows, cobev_data::kitti::Precision::Decimals(4))?;
+        cobev_data::formats::kitti::write_labels(
+            &labels,
+            &rows,
+            cobev_data::formats::kitti::Precision::Decimals(4),
+        )?;
         let mut canvas = frame.sample.image.clone();
         let tilt = base.ground_tilt();
         for r in &rows {
@@ -750,7 +754,7 @@ mod tests {
                 crate::inference::InferFrame {
                     index: i,
                     original_calib: s.calib.clone(),
-                    perturbation: cobev_data::perturb::CameraPerturbation::IDENTITY,
+                    perturbation: cobev_data::augmentation::perturb::CameraPerturbation::IDENTITY,
                     sample: s,
                 }
             })

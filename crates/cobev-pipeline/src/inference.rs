@@ -12,13 +12,13 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
+use cobev_data::augmentation::perturb::{CameraPerturbation, PerturbConfig, WarpMethod};
 use cobev_data::classes::ClassMap;
-use cobev_data::dair::KittiConversion;
 use cobev_data::dataset::{Dataset, Source};
+use cobev_data::formats::dair::KittiConversion;
+use cobev_data::formats::kitti::{self, KittiObject, Precision};
+use cobev_data::formats::rope3d::fix_angles;
 use cobev_data::frames::CameraCalib;
-use cobev_data::kitti::{self, KittiObject, Precision};
-use cobev_data::perturb::{CameraPerturbation, PerturbConfig, WarpMethod};
-use cobev_data::rope3d::fix_angles;
 use cobev_data::sample::Sample;
 use cobev_eval::FrameLabels;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -311,7 +311,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         write_dair(dir.path(), 4).unwrap();
         let ds = open(dir.path(), "train");
-        let p = PerturbConfig::robustness(cobev_data::perturb::PerturbFactors::ALL);
+        let p = PerturbConfig::robustness(cobev_data::augmentation::perturb::PerturbFactors::ALL);
         let run = |seed| {
             let opts = InferOptions {
                 perturbation: Some(p),
@@ -341,7 +341,7 @@ mod tests {
     #[test]
     fn real_rope3d_frame_ground_truth_and_rope_score() {
         use cobev_data::dataset::{DatasetSpec, Source};
-        use cobev_data::rope3d::Rope3dDataset;
+        use cobev_data::formats::rope3d::Rope3dDataset;
         let root = cobev_data::fixtures::fixture_path("real/rope3d-demo");
         let d = Rope3dDataset::open(&root).unwrap();
         let token = d.tokens()[0].clone();

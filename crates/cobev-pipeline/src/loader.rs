@@ -3,7 +3,7 @@
 //! * [`epoch_order`]: the sample order of one epoch, a seeded shuffle that depends only on
 //!   (seed, epoch), so a resumed run visits the same samples in the same order.
 //! * [`epoch_seed`]: the seed of one epoch's augmentation draws, for
-//!   `cobev_data::params::aug_rng(epoch_seed, sample_index, stream)`.
+//!   `cobev_data::augmentation::params::aug_rng(epoch_seed, sample_index, stream)`.
 //! * [`Prefetcher`]: runs a batch-loading function on a background thread, a few batches ahead
 //!   of the training loop; the function itself decodes and augments the samples of a batch in
 //!   parallel (rayon), e.g. through `cobev_data::dataset::Dataset::load_batch`.

@@ -7,10 +7,10 @@ use std::sync::{Arc, Mutex, MutexGuard};
 
 use candle_core::{DType, Device, Var};
 use candle_nn::VarMap;
-use cobev_data::augment::AugmentConfig;
+use cobev_data::augmentation::augment::AugmentConfig;
+use cobev_data::augmentation::params::{aug_rng, RngStream};
 use cobev_data::dataset::Dataset;
-use cobev_data::kitti::KittiObject;
-use cobev_data::params::{aug_rng, RngStream};
+use cobev_data::formats::kitti::KittiObject;
 use cobev_data::sample::{ClassList, Sample};
 use cobev_eval::Protocol;
 use cobev_model::batch::{Batch, SampleAugmentation};
@@ -351,7 +351,7 @@ pub fn kitti_export(protocol: Protocol, cfg: &DetectorConfig) -> KittiExport {
         score_threshold: cfg.decode.kitti_score_threshold,
         ry: match cfg.box_convention {
             cobev_model::config::BoxConvention::Physical => {
-                cobev_data::dair::RyConvention::LabelConverter
+                cobev_data::formats::dair::RyConvention::LabelConverter
             }
             cobev_model::config::BoxConvention::ReferenceDxW => base.ry,
         },
@@ -438,7 +438,7 @@ mod memory_tests {
     fn physical_boxes_are_exported_with_the_ground_truths_heading() {
         // A detection equal to a DAIR-V2X-I object must get the rotation_y (and alpha) the
         // benchmark's ground-truth converter writes for that object.
-        use cobev_data::dair::{objects_to_kitti, DairObject, KittiConversion};
+        use cobev_data::formats::dair::{objects_to_kitti, DairObject, KittiConversion};
         use cobev_data::frames::{rigid, rot_y, rot_z, wrap_angle, CameraCalib, EgoBox, Vec3};
         use cobev_model::head::decode::{to_kitti, Detection};
         let r0 = nalgebra::Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);

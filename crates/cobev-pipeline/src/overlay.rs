@@ -2,7 +2,7 @@
 //! over the ground truth, and the ground truth the detector cannot see (outside its BEV grid)
 //! marked as out of range rather than left looking like a miss.
 
-use cobev_data::kitti::KittiObject;
+use cobev_data::formats::kitti::KittiObject;
 use cobev_data::sample::Sample;
 use cobev_model::config::GridConfig;
 use cobev_viz::{BoxKind, FrameBox};

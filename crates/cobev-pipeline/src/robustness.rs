@@ -8,8 +8,8 @@
 use std::fmt::Write as _;
 use std::sync::Arc;
 
+use cobev_data::augmentation::perturb::{PerturbConfig, PerturbFactors};
 use cobev_data::dataset::Dataset;
-use cobev_data::perturb::{PerturbConfig, PerturbFactors};
 use cobev_eval::EvalConfig;
 use serde::Serialize;
 

@@ -9,8 +9,8 @@ use std::sync::Arc;
 
 use candle_nn::VarMap;
 use cobev_data::dataset::{Dataset, DatasetFormat, DatasetSpec, Source};
-use cobev_data::kitti_layout::read_id_list;
-use cobev_data::rope3d::Rope3dProtocol;
+use cobev_data::formats::kitti_layout::read_id_list;
+use cobev_data::formats::rope3d::Rope3dProtocol;
 use cobev_data::sample::{DepthSource, SampleOptions};
 use cobev_data::DataError;
 use cobev_eval::EvalConfig;

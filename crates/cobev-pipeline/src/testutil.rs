@@ -5,11 +5,13 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use cobev_data::dair::{write_data_info, write_splits, DairFrameFiles, DairObject, Splits};
 use cobev_data::dataset::{Dataset, DatasetFormat, DatasetSpec};
+use cobev_data::formats::dair::{
+    write_data_info, write_splits, DairFrameFiles, DairObject, Splits,
+};
+use cobev_data::formats::image_io::write_rgb;
+use cobev_data::formats::kitti::KittiObject;
 use cobev_data::frames::{bbox_of, clip_bbox, rigid, rot_x, CameraCalib, EgoBox, Vec3};
-use cobev_data::image_io::write_rgb;
-use cobev_data::kitti::KittiObject;
 use image::{Rgb, RgbImage};
 use nalgebra::Matrix3;
 
@@ -63,7 +65,7 @@ pub fn write_dair(root: &Path, n: usize) -> Result<()> {
         DairFrameFiles::standard(&id, &calib, objects).write(root)?;
         let img = RgbImage::from_pixel(640, 360, Rgb([90, 100, 110]));
         write_rgb(root.join(format!("image/{id}.jpg")), &img)?;
-        records.push(cobev_data::dair::DataInfoRecord::standard(&id));
+        records.push(cobev_data::formats::dair::DataInfoRecord::standard(&id));
         if f % 2 == 1 { &mut val } else { &mut train }.push(id);
     }
     write_data_info(root.join("data_info.json"), &records)?;
@@ -96,7 +98,7 @@ pub struct Oracle {
 
 impl Oracle {
     pub fn new(root: &Path, calibration_blind: bool) -> Self {
-        let d = cobev_data::dair::DairDataset::open(root).expect("fixture opens");
+        let d = cobev_data::formats::dair::DairDataset::open(root).expect("fixture opens");
         Oracle {
             source: cobev_data::dataset::Source::Dair(d),
             calibration_blind,

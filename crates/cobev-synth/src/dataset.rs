@@ -1,16 +1,18 @@
 //! Generating the whole set and writing it in the DAIR-V2X-I native layout through
-//! `cobev_data::dair` (see `data-specs/synthetic.md`).
+//! `cobev_data::formats::dair` (see `data-specs/synthetic.md`).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use cobev_data::dair::{write_data_info, write_splits, DairFrameFiles, DataInfoRecord, Splits};
-use cobev_data::depth_map::write_depth_png;
 use cobev_data::error::write_atomic;
+use cobev_data::formats::dair::{
+    write_data_info, write_splits, DairFrameFiles, DataInfoRecord, Splits,
+};
+use cobev_data::formats::depth_map::write_depth_png;
+use cobev_data::formats::image_io::{write_rgb_as, Encoding};
+use cobev_data::formats::pcd::{write_pcd, PcdEncoding};
 use cobev_data::frames::CameraCalib;
-use cobev_data::image_io::{write_rgb_as, Encoding};
-use cobev_data::pcd::{write_pcd, PcdEncoding};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -293,7 +295,7 @@ pub fn generate(cfg: &SynthConfig, root: &Path) -> Result<SynthSummary, SynthErr
         }
         lidar_points += w.points;
     }
-    write_data_info(root.join(cobev_data::dair::DATA_INFO), &records)?;
+    write_data_info(root.join(cobev_data::formats::dair::DATA_INFO), &records)?;
     let mut splits = Splits::default();
     splits.set("train", train.clone());
     splits.set("val", val.clone());

@@ -18,7 +18,7 @@
 //! `synth_occlusion`, `synth_truncation`, `synth_projected_pixels`, `synth_visible_pixels`); DAIR
 //! readers keep unknown keys, so the files stay in the native layout.
 
-use cobev_data::dair::DairObject;
+use cobev_data::formats::dair::DairObject;
 use cobev_data::frames::{image_extent, CameraCalib, ImageExtent};
 use serde_json::Value;
 

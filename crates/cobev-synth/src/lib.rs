@@ -1,5 +1,5 @@
 //! The synthetic roadside dataset of cobev: deterministic from a seed, written in the
-//! DAIR-V2X-I native layout through `cobev_data::dair`, so every reader, the training loop and
+//! DAIR-V2X-I native layout through `cobev_data::formats::dair`, so every reader, the training loop and
 //! the evaluation run on it as on the real dataset. See `data-specs/synthetic.md`.
 //!
 //! * [`camera`]: one fixed roadside camera per intersection (height 5.5–9 m, pitch 8–20° down,

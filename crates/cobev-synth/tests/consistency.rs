@@ -5,9 +5,10 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-use cobev_data::dair::{read_splits, DairDataset, LabelSource};
+use cobev_data::formats::dair::{read_splits, DairDataset};
+use cobev_data::formats::image_io::read_rgb;
 use cobev_data::frames::{image_extent, transform_point, EgoBox, Vec3};
-use cobev_data::image_io::read_rgb;
+use cobev_data::sample::LabelSource;
 use cobev_synth::camera::CameraRig;
 use cobev_synth::labels::{label_frame, occluded_state};
 use cobev_synth::objects::{ObjectClass, SceneObject};
@@ -243,7 +244,7 @@ trait CornersInside {
     fn ebox_corners_inside(&self, calib: &cobev_data::frames::CameraCalib, w: u32, h: u32) -> bool;
 }
 
-impl CornersInside for cobev_data::dair::DairObject {
+impl CornersInside for cobev_data::formats::dair::DairObject {
     fn ebox_corners_inside(&self, calib: &cobev_data::frames::CameraCalib, w: u32, h: u32) -> bool {
         self.ego_box().corners().iter().all(|c| {
             calib
@@ -359,7 +360,7 @@ fn lidar_clouds_read_back_and_lie_on_the_scene() {
     let dir = tempfile::tempdir().unwrap();
     let summary = generate(&cfg, dir.path()).unwrap();
     let ds = DairDataset::open(dir.path()).unwrap();
-    let pts = cobev_data::pcd::read_points(ds.pointcloud_path("000000").unwrap()).unwrap();
+    let pts = cobev_data::formats::pcd::read_points(ds.pointcloud_path("000000").unwrap()).unwrap();
     assert_eq!(pts.len(), summary.lidar_points);
     let frame = generate_frame(&cfg, 0, 0).unwrap();
     assert_eq!(

@@ -6,7 +6,7 @@
 //! paths (another SIMD width, FMA or not) swaps them, so two different objects get compared.
 //! Pairing by centre distance does not depend on any field that rounding can reorder.
 
-use cobev_data::kitti::KittiObject;
+use cobev_data::formats::kitti::KittiObject;
 
 /// The fields compared after pairing, in the order of `fields`.
 pub const FIELDS: [&str; 8] = ["score", "h", "w", "l", "rotation_y", "x", "y", "z"];

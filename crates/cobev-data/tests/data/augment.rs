@@ -1,12 +1,12 @@
 //! ida / bda: parity of the matrices with the reference fixtures, agreement of the image and box
 //! transforms with the matrices, seeded sampling and config validation.
 
-use cobev_data::augment::{
+use cobev_data::augmentation::augment::{
     AugmentConfig, BdaAugConfig, BdaParams, IdaAugConfig, IdaParams, IdaRandomConfig,
 };
+use cobev_data::augmentation::params::{aug_rng, RngStream};
 use cobev_data::fixtures::fixture_path;
 use cobev_data::frames::{transform_point, wrap_angle, EgoBox, Mat4, Vec3};
-use cobev_data::params::{aug_rng, RngStream};
 use image::{Rgb, RgbImage};
 use nalgebra::Vector2;
 use safetensors::{Dtype, SafeTensors};

@@ -3,7 +3,7 @@
 //! box types, ground planes rebuild, and BEVHeight's DAIR ry formula is the geometric ry for a
 //! level camera looking along ego +x.
 
-use cobev_data::dair::{objects_to_kitti, DairObject, KittiConversion, RyConvention};
+use cobev_data::formats::dair::{objects_to_kitti, DairObject, KittiConversion, RyConvention};
 use cobev_data::frames::{
     rigid, rot_x, rot_y, rot_z, ry_bevheight_dair, transform_point, wrap_angle, CamBox,
     CameraCalib, EgoBox, GroundPlane, Vec3,

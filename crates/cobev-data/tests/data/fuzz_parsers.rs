@@ -7,7 +7,7 @@
 
 use std::path::Path;
 
-use cobev_data::{dair, kitti, pcd, rope3d};
+use cobev_data::formats::{dair, kitti, pcd, rope3d};
 use proptest::prelude::*;
 
 use crate::fuzz_budget::Budget;

@@ -5,12 +5,12 @@
 use std::path::Path;
 use std::time::Instant;
 
-use cobev_data::dair;
 use cobev_data::error::{read_capped, read_text};
-use cobev_data::kitti;
-use cobev_data::kitti_layout::{read_id_list, KittiLayout};
-use cobev_data::pcd;
-use cobev_data::rope3d;
+use cobev_data::formats::dair;
+use cobev_data::formats::kitti;
+use cobev_data::formats::kitti_layout::{read_id_list, KittiLayout};
+use cobev_data::formats::pcd;
+use cobev_data::formats::rope3d;
 
 const ROW: &str =
     "car 0 0 4.6186 970.65 592.09 1233.72 874.64 1.0505 1.8402 4.3969 1.0406 1.8877 23.8995 4.6621";
@@ -187,7 +187,7 @@ fn files_over_the_cap_are_errors_not_allocations() {
     );
     has(pcd::read_points(&p), &["000000.txt", "268435456-byte cap"]);
     has(
-        cobev_data::image_io::read_rgb(&p),
+        cobev_data::formats::image_io::read_rgb(&p),
         &["000000.txt", "268435456-byte cap"],
     );
     assert!(t.elapsed().as_secs() < 2);

@@ -2,13 +2,13 @@
 
 use std::path::Path;
 
-use cobev_data::dair;
 use cobev_data::dataset::{Dataset, DatasetFormat, DatasetSpec};
-use cobev_data::image_io;
-use cobev_data::kitti;
-use cobev_data::kitti_layout::KittiLayout;
-use cobev_data::pcd;
-use cobev_data::rope3d::{self, Rope3dDataset};
+use cobev_data::formats::dair;
+use cobev_data::formats::image_io;
+use cobev_data::formats::kitti;
+use cobev_data::formats::kitti_layout::KittiLayout;
+use cobev_data::formats::pcd;
+use cobev_data::formats::rope3d::{self, Rope3dDataset};
 
 const ROW: &str =
     "car 0 0 4.6186 970.65 592.09 1233.72 874.64 1.0505 1.8402 4.3969 1.0406 1.8877 23.8995 4.6621";

@@ -2,10 +2,12 @@
 //! actual pixels), the reference's PIL-style warp does what it documents, sampling is seeded and
 //! has the paper's statistics, configs are validated.
 
+use cobev_data::augmentation::params::{aug_rng, RngStream};
+use cobev_data::augmentation::perturb::{
+    CameraPerturbation, PerturbConfig, PerturbFactors, WarpMethod,
+};
+use cobev_data::augmentation::warp::apply_homography;
 use cobev_data::frames::{rigid, rot_y, rot_z, transform_point, CameraCalib, Vec3};
-use cobev_data::params::{aug_rng, RngStream};
-use cobev_data::perturb::{CameraPerturbation, PerturbConfig, PerturbFactors, WarpMethod};
-use cobev_data::warp::apply_homography;
 use image::RgbImage;
 use nalgebra::{Matrix3, Vector2};
 

@@ -4,8 +4,8 @@
 
 use cobev_data::dataset::{DatasetFormat, DatasetSpec};
 use cobev_data::fixtures::fixture_path;
+use cobev_data::formats::rope3d::{Rope3dDataset, Rope3dProtocol, Rope3dSplit};
 use cobev_data::frames::{image_extent, transform_point, Vec3};
-use cobev_data::rope3d::{Rope3dDataset, Rope3dProtocol, Rope3dSplit};
 use std::collections::BTreeMap;
 
 const TOKEN: &str = "148711_yz2n151d20211124air_420_1637216135_1637217683_60_obstacle";

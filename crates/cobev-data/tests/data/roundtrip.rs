@@ -1,9 +1,10 @@
 //! Every writer's output reads back to the same values (exactly, where the format stores the
 //! full f64), and a dataset written with the writers opens with the readers.
 
-use cobev_data::dair::{self, DairDataset, DairFrameFiles, DairObject, LabelSource, Splits};
+use cobev_data::formats::dair::{self, DairDataset, DairFrameFiles, DairObject, Splits};
+use cobev_data::formats::image_io;
 use cobev_data::frames::{rigid, rot_y, rot_z, CameraCalib, EgoBox, Vec3};
-use cobev_data::image_io;
+use cobev_data::sample::LabelSource;
 use nalgebra::Matrix3;
 
 fn camera() -> CameraCalib {
@@ -133,7 +134,7 @@ fn dair_files_round_trip_exactly() {
 #[test]
 fn dair_dataset_through_the_sample_api() {
     use cobev_data::dataset::{Dataset, DatasetFormat, DatasetSpec};
-    use cobev_data::pcd;
+    use cobev_data::formats::pcd;
     use std::sync::Arc;
 
     let dir = tempfile::tempdir().unwrap();
@@ -216,7 +217,7 @@ fn dair_dataset_through_the_sample_api() {
 
 #[test]
 fn point_cloud_files_round_trip() {
-    use cobev_data::pcd::{self, PcdEncoding};
+    use cobev_data::formats::pcd::{self, PcdEncoding};
     let dir = tempfile::tempdir().unwrap();
     let pts: Vec<[f32; 4]> = (0..500)
         .map(|i| {
@@ -248,8 +249,8 @@ fn point_cloud_files_round_trip() {
 
 #[test]
 fn denorm_and_token_lists_round_trip() {
+    use cobev_data::formats::rope3d;
     use cobev_data::frames::GroundPlane;
-    use cobev_data::rope3d;
     let dir = tempfile::tempdir().unwrap();
     let g = GroundPlane::from_coeffs([-0.01091203, -0.9771157, -0.2124285, 7.0043797493]);
     let p = dir.path().join("d.txt");
@@ -268,9 +269,9 @@ fn denorm_and_token_lists_round_trip() {
 #[test]
 fn kitti_layout_round_trip() {
     use cobev_data::dataset::{Dataset, DatasetFormat, DatasetSpec};
+    use cobev_data::formats::kitti::{KittiCalib, KittiObject, Precision};
+    use cobev_data::formats::kitti_layout::{self, KittiFrame, KittiLayout};
     use cobev_data::frames::CamBox;
-    use cobev_data::kitti::{KittiCalib, KittiObject, Precision};
-    use cobev_data::kitti_layout::{self, KittiFrame, KittiLayout};
 
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path();
@@ -376,9 +377,9 @@ fn kitti_layout_round_trip() {
 /// finds images in any folder, and forms both split protocols.
 #[test]
 fn rope3d_full_layout() {
-    use cobev_data::kitti::{self, Precision};
-    use cobev_data::kitti_layout::kitti_calib_for;
-    use cobev_data::rope3d::{self, Rope3dDataset, Rope3dProtocol, Rope3dSplit};
+    use cobev_data::formats::kitti::{self, Precision};
+    use cobev_data::formats::kitti_layout::kitti_calib_for;
+    use cobev_data::formats::rope3d::{self, Rope3dDataset, Rope3dProtocol, Rope3dSplit};
 
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path();
@@ -483,8 +484,8 @@ proptest::proptest! {
 #[test]
 fn rope3d_demo_exports_to_a_kitti_layout() {
     use cobev_data::classes::ClassMap;
-    use cobev_data::kitti_layout::{export_rope3d_frame, KittiLayout};
-    use cobev_data::rope3d::Rope3dDataset;
+    use cobev_data::formats::kitti_layout::{export_rope3d_frame, KittiLayout};
+    use cobev_data::formats::rope3d::Rope3dDataset;
     use cobev_data::sample::ClassList;
 
     let token = "148711_yz2n151d20211124air_420_1637216135_1637217683_60_obstacle";
@@ -521,9 +522,9 @@ fn rope3d_demo_exports_to_a_kitti_layout() {
 
 #[test]
 fn dair_frame_exports_to_a_kitti_layout() {
-    use cobev_data::dair::{KittiConversion, RyConvention};
-    use cobev_data::kitti_layout::{export_dair_frame, KittiLayout};
-    use cobev_data::pcd;
+    use cobev_data::formats::dair::{KittiConversion, RyConvention};
+    use cobev_data::formats::kitti_layout::{export_dair_frame, KittiLayout};
+    use cobev_data::formats::pcd;
 
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("dair");
@@ -579,7 +580,7 @@ fn dataset_spec_json() {
     assert_eq!(s.format, DatasetFormat::Rope3d);
     assert_eq!(
         s.rope3d_protocol,
-        cobev_data::rope3d::Rope3dProtocol::Heterologous
+        cobev_data::formats::rope3d::Rope3dProtocol::Heterologous
     );
     assert_eq!(s.dair_labels, LabelSource::VirtualLidar);
     assert_eq!(s.split, "val");

@@ -1,8 +1,8 @@
 //! The range and camera-height analyses: bin placement, the per-bin rule, partition of the
 //! counts, the PNG and the JSON.
 
+use cobev_data::formats::kitti::KittiObject;
 use cobev_data::frames::GroundPlane;
-use cobev_data::kitti::KittiObject;
 use cobev_eval::binned::{analyze, ApSelect, BinBy, BinSpec, DistanceMeasure};
 use cobev_eval::{ApMetric, EvalConfig, FrameLabels, Metric};
 

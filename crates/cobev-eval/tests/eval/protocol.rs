@@ -2,7 +2,7 @@
 //! quirk, neighbour classes, DontCare, difficulty filtering, the AOS switch, bad inputs and
 //! the folder rules.
 
-use cobev_data::kitti::{format_labels, KittiObject, Precision};
+use cobev_data::formats::kitti::{format_labels, KittiObject, Precision};
 use cobev_eval::config::{AosMode, IdsFrom};
 use cobev_eval::labels::{load_folders, FolderSpec};
 use cobev_eval::{evaluate, ApMetric, EvalConfig, EvalError, FrameLabels, Metric};

@@ -26,8 +26,8 @@
 
 use candle_core::{bail, DType, Device, ModuleT, Result, Tensor};
 use candle_nn::VarBuilder;
+use cobev_data::frames::Point;
 use cobev_data::frames::Vec3;
-use cobev_data::pcd::Point;
 use cobev_ops::conv3d::Conv3dConfig;
 use serde::{Deserialize, Serialize};
 

@@ -19,7 +19,7 @@
 
 use candle_core::{bail, ModuleT, Result, Tensor};
 use candle_nn::VarBuilder;
-use cobev_data::pcd::Point;
+use cobev_data::frames::Point;
 use serde::{Deserialize, Serialize};
 
 use crate::batch::Batch;

@@ -17,9 +17,9 @@
 
 use candle_core::{bail, DType, Result, Tensor};
 use cobev_data::classes::ClassMap;
-use cobev_data::dair::{alpha_bevheight, RyConvention};
+use cobev_data::formats::dair::{alpha_bevheight, RyConvention};
+use cobev_data::formats::kitti::KittiObject;
 use cobev_data::frames::{image_extent, transform_point, CameraCalib, EgoBox, Vec3};
-use cobev_data::kitti::KittiObject;
 
 use crate::config::{BoxConvention, DetectorConfig};
 use crate::head::centerpoint_head::{HeadOutput, TaskOutput};

@@ -35,9 +35,9 @@ pub struct LiftingCamera {
     /// Intrinsics at the original resolution (not scaled by the ida) and cam→ego.
     pub calib: CameraCalib,
     /// Image-data augmentation: original-image pixels → network-input pixels
-    /// (`[[A, 0, b], [0 0 1 0], [0 0 0 1]]`, see `cobev_data::augment::IdaParams::matrix`).
+    /// (`[[A, 0, b], [0 0 1 0], [0 0 0 1]]`, see `cobev_data::augmentation::augment::IdaParams::matrix`).
     pub ida: Mat4,
-    /// BEV augmentation applied to the lifted points (`cobev_data::augment::BdaParams::matrix`).
+    /// BEV augmentation applied to the lifted points (`cobev_data::augmentation::augment::BdaParams::matrix`).
     pub bda: Mat4,
 }
 

@@ -2,7 +2,7 @@
 //! vector, ground truth through the class lists and the bda.
 
 use candle_core::Device;
-use cobev_data::augment::{BdaParams, IdaParams};
+use cobev_data::augmentation::augment::{BdaParams, IdaParams};
 use cobev_data::classes::ClassMap;
 use cobev_data::frames::{rigid, rot_y, rot_z, CameraCalib, EgoBox, Vec3};
 use cobev_data::sample::{ClassList, Sample, SampleObject};

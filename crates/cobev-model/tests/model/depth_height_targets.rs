@@ -7,10 +7,10 @@
 //! as depth points that project back onto their pixels, and `auto` falls back to LiDAR.
 
 use candle_core::Device;
-use cobev_data::augment::{BdaParams, IdaParams};
+use cobev_data::augmentation::augment::{BdaParams, IdaParams};
 use cobev_data::classes::ClassMap;
-use cobev_data::dair::DairDataset;
 use cobev_data::dataset::Source;
+use cobev_data::formats::dair::DairDataset;
 use cobev_data::frames::transform_point;
 use cobev_data::sample::{DepthSource, Sample, SampleOptions};
 use cobev_model::batch::{Batch, SampleAugmentation};
@@ -190,7 +190,8 @@ fn depth_maps_load_as_points_on_their_pixels_and_auto_falls_back_to_lidar() {
     let s = src.load(&id, &opts(DepthSource::DepthMap)).unwrap();
     let pts = s.depth_points.as_ref().unwrap();
     let map =
-        cobev_data::depth_map::read_depth_png(dir.path().join(format!("depth/{id}.png"))).unwrap();
+        cobev_data::formats::depth_map::read_depth_png(dir.path().join(format!("depth/{id}.png")))
+            .unwrap();
     assert_eq!(pts.len(), map.valid());
     assert!(
         pts.len() > (map.width * map.height / 3) as usize,
@@ -213,7 +214,8 @@ fn depth_maps_load_as_points_on_their_pixels_and_auto_falls_back_to_lidar() {
     std::fs::remove_file(dir.path().join(format!("depth/{id}.png"))).unwrap();
     let lidar = src.load(&id, &opts(DepthSource::Auto)).unwrap();
     let cloud =
-        cobev_data::pcd::read_points(dir.path().join(format!("velodyne/{id}.pcd"))).unwrap();
+        cobev_data::formats::pcd::read_points(dir.path().join(format!("velodyne/{id}.pcd")))
+            .unwrap();
     assert_eq!(lidar.depth_points.unwrap().len(), cloud.len());
     let e = src
         .load(&id, &opts(DepthSource::DepthMap))

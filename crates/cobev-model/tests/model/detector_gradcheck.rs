@@ -6,7 +6,7 @@
 
 use crate::module_gradcheck::{assert_all_touched, check_module_params};
 use candle_core::{Device, Tensor};
-use cobev_data::augment::{BdaParams, IdaParams};
+use cobev_data::augmentation::augment::{BdaParams, IdaParams};
 use cobev_data::frames::{rigid, rot_y, rot_z, CameraCalib, EgoBox, Vec3};
 use cobev_model::batch::Batch;
 use cobev_model::config::{DetectorConfig, LiftingMode};

@@ -873,7 +873,7 @@ fn voxel_features_move_with_bda() {
     let before = vox
         .voxelize_one(&[[1.5, 0.5, 1.0, 7.0], [-2.5, 3.5, 0.4, 9.0]])
         .0;
-    let bda = cobev_data::augment::BdaParams {
+    let bda = cobev_data::augmentation::augment::BdaParams {
         rotate_deg: 90.0,
         ..Default::default()
     };

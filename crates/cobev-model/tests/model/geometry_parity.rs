@@ -5,9 +5,9 @@
 
 use crate::common::*;
 use candle_core::Tensor;
-use cobev_data::augment::{BdaParams, IdaParams};
+use cobev_data::augmentation::augment::{BdaParams, IdaParams};
+use cobev_data::formats::{dair, rope3d};
 use cobev_data::frames::{CameraCalib, Mat4};
-use cobev_data::{dair, rope3d};
 use cobev_model::bev::partial_pillar_pooling::LiftingPlanner;
 use cobev_model::lifting::lifting_geometry::{
     lift_depth, lift_height, LiftingCamera, LiftingTransform,

@@ -11,10 +11,10 @@
 //! the matrices `Batch` assembles from a `Sample` (calibration, ida, bda) against the labels.
 
 use candle_core::Device;
-use cobev_data::augment::{BdaParams, IdaParams};
+use cobev_data::augmentation::augment::{BdaParams, IdaParams};
 use cobev_data::classes::ClassMap;
-use cobev_data::dair::DairDataset;
 use cobev_data::dataset::Source;
+use cobev_data::formats::dair::DairDataset;
 use cobev_data::frames::transform_point;
 use cobev_data::sample::SampleOptions;
 use cobev_model::batch::{Batch, SampleAugmentation};

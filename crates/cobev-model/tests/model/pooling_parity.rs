@@ -14,7 +14,7 @@ use std::sync::Arc;
 
 use crate::common::*;
 use candle_core::{DType, Device, Tensor};
-use cobev_data::augment::{BdaParams, IdaParams};
+use cobev_data::augmentation::augment::{BdaParams, IdaParams};
 use cobev_data::frames::{rigid, rot_y, rot_z, CameraCalib, Vec3};
 use cobev_model::bev::partial_pillar_pooling::{LiftingPlanner, VoxelGrid};
 use cobev_model::lifting::lifting_geometry::LiftingCamera;

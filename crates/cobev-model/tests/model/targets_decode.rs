@@ -2,11 +2,11 @@
 //! geometry.md §9, protocol.md §1).
 
 use candle_core::{Device, Tensor};
-use cobev_data::dair::alpha_bevheight;
+use cobev_data::formats::dair::alpha_bevheight;
+use cobev_data::formats::kitti::{format_labels, parse_labels, Precision};
 use cobev_data::frames::{
     image_extent, rigid, rot_y, rot_z, wrap_angle, CameraCalib, EgoBox, Vec3,
 };
-use cobev_data::kitti::{format_labels, parse_labels, Precision};
 use cobev_model::config::{BoxConvention, DetectorConfig};
 use cobev_model::head::centerpoint_head::{HeadOutput, TaskOutput};
 use cobev_model::head::decode::{
@@ -393,7 +393,7 @@ fn geometric_ry_is_consistent_with_the_camera_box() {
     let names = DetectorConfig::default().head.class_names();
     let car = ego(30.0, -2.0, 0.8, 4.5, 1.9, 1.6, 0.4);
     let cfg = KittiExport {
-        ry: cobev_data::dair::RyConvention::Geometric,
+        ry: cobev_data::formats::dair::RyConvention::Geometric,
         decimals: None,
         ..KittiExport::dair()
     };

@@ -6,7 +6,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use candle_core::{DType, Device, Module};
 use candle_nn::{BatchNorm, BatchNormConfig, Linear};
-use cobev_data::params::{aug_rng, RngStream};
+use cobev_data::augmentation::params::{aug_rng, RngStream};
 use rand::{Rng, SeedableRng};
 
 use super::*;

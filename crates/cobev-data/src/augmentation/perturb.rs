@@ -11,9 +11,9 @@
 //! The image is warped with the exact homography H = K′·Rx·Rz·K⁻¹ ([`WarpMethod::Exact`], the
 //! default), or approximately as the reference's PIL code does it ([`WarpMethod::ReferencePil`]).
 
+use crate::augmentation::params::{aug_rng, check_prob, check_value, ParamError, RngStream};
+use crate::augmentation::warp;
 use crate::frames::{rigid, rot_x, rot_z, CameraCalib, Vec3};
-use crate::params::{aug_rng, check_prob, check_value, ParamError, RngStream};
-use crate::warp;
 use image::RgbImage;
 use nalgebra::Matrix3;
 use rand::Rng;

@@ -189,7 +189,7 @@ mod tests {
     fn eight_bit_and_non_png_files_are_errors_naming_the_file() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("rgb.png");
-        crate::image_io::write_rgb(&p, &image::RgbImage::new(2, 2)).unwrap();
+        crate::formats::image_io::write_rgb(&p, &image::RgbImage::new(2, 2)).unwrap();
         let e = read_depth_png(&p).unwrap_err().to_string();
         assert!(e.contains("rgb.png") && e.contains("16-bit"), "{e}");
         let q = dir.path().join("junk.png");

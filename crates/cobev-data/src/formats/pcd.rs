@@ -11,9 +11,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use crate::error::{read_bytes, write_atomic, DataError, Result};
-
-/// One point: x, y, z, intensity.
-pub type Point = [f32; 4];
+use crate::frames::Point;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Scalar {

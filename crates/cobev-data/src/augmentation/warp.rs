@@ -13,7 +13,7 @@
 //! consistent with `out_from_src` while high frequencies are filtered as PIL's antialiased resize
 //! does.
 
-use crate::params::ParamError;
+use crate::augmentation::params::ParamError;
 use image::{imageops::FilterType, RgbImage};
 use nalgebra::{Matrix3, Vector2, Vector3};
 use rayon::prelude::*;

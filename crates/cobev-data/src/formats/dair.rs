@@ -30,12 +30,13 @@ use serde_json::{Map, Value};
 
 use crate::classes::ClassMap;
 use crate::error::{read_text, write_atomic, DataError, Result};
+use crate::formats::image_io;
+use crate::formats::kitti::KittiObject;
 use crate::frames::{
     rigid, rigid_inverse, rotation_part, transform_point, translation_part, CameraCalib, EgoBox,
     Mat4, Vec3,
 };
-use crate::image_io;
-use crate::kitti::KittiObject;
+use crate::sample::LabelSource;
 
 /// Name of the index file at the dataset root.
 pub const DATA_INFO: &str = "data_info.json";
@@ -914,16 +915,6 @@ pub fn write_splits(path: impl AsRef<Path>, s: &Splits) -> Result<()> {
 
 // ---------------------------------------------------------------------------------------------
 // The dataset
-
-/// Which label folder to use. BEVHeight/CoBEV train and evaluate on `label/camera`. In configs:
-/// `"camera"` or `"virtuallidar"`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum LabelSource {
-    #[default]
-    Camera,
-    VirtualLidar,
-}
 
 /// A DAIR-V2X-I single-infrastructure dataset: `data_info.json` indexed by frame id. Files of
 /// a frame are read on demand.

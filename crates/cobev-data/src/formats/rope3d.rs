@@ -26,9 +26,9 @@ use serde::{Deserialize, Serialize};
 use yaml_rust2::{Yaml, YamlLoader};
 
 use crate::error::{parse_f64, read_text, write_atomic, DataError, Result};
+use crate::formats::image_io;
+use crate::formats::kitti::{self, KittiObject};
 use crate::frames::{rigid, rigid_inverse, wrap_angle, CameraCalib, GroundPlane, Mat4, Vec3};
-use crate::image_io;
-use crate::kitti::{self, KittiObject};
 use crate::sample::{ClassList, Sample, SampleObject};
 
 // ---------------------------------------------------------------------------------------------

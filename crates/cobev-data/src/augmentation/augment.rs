@@ -1,6 +1,6 @@
 //! Image-space augmentation (`ida`) and BEV augmentation (`bda`) and their random sampling from
 //! validated config ranges (the seeding scheme, shared with the camera perturbation, is in
-//! [`crate::params`]). Spec, with the reference's
+//! [`crate::augmentation::params`]). Spec, with the reference's
 //! formulas: `data-specs/augmentation.md`.
 //!
 //! * **ida** acts on pixel coordinates (u, v, ·, 1) of the original image and gives pixel
@@ -8,11 +8,11 @@
 //!   the image so that this holds exactly (pixel centres at integer coordinates, as for K).
 //! * **bda** acts on ego-frame points (x, y, z, 1) after lifting, and on the GT boxes.
 
+use crate::augmentation::params::{check_prob, check_range, check_value, uniform, ParamError};
+use crate::augmentation::perturb::PerturbConfig;
+use crate::augmentation::warp::{self, MAX_OUTPUT_SIDE};
 use crate::error::DataError;
 use crate::frames::{rigid, rot_z, transform_point, wrap_angle, EgoBox, Mat4, Vec3};
-use crate::params::{check_prob, check_range, check_value, uniform, ParamError};
-use crate::perturb::PerturbConfig;
-use crate::warp::{self, MAX_OUTPUT_SIDE};
 use image::RgbImage;
 use nalgebra::{Matrix3, Vector2};
 use rand::Rng;

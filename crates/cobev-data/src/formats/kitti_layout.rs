@@ -23,16 +23,17 @@ use image::RgbImage;
 use nalgebra::Matrix3x4;
 
 use crate::error::{write_atomic, DataError, Result};
+use crate::formats::image_io;
+use crate::formats::kitti::{self, KittiCalib, KittiObject, Precision};
+use crate::formats::pcd;
+use crate::formats::rope3d::{kitti_row_to_object, read_denorm, write_denorm};
+use crate::frames::Point;
 use crate::frames::{rigid, rigid_inverse, CameraCalib, GroundPlane, Mat4};
-use crate::image_io;
-use crate::kitti::{self, KittiCalib, KittiObject, Precision};
-use crate::pcd::{self, Point};
-use crate::rope3d::{kitti_row_to_object, read_denorm, write_denorm};
 use crate::sample::{ClassList, Sample};
 
 /// Reads a frame-id list (`ImageSets/*.txt`): one id per line, blank lines skipped.
 pub fn read_id_list(path: impl AsRef<Path>) -> Result<Vec<String>> {
-    crate::rope3d::read_tokens(path)
+    crate::formats::rope3d::read_tokens(path)
 }
 
 /// Writes a frame-id list atomically (one id per line, trailing newline).
@@ -281,14 +282,14 @@ pub fn write_frame(root: impl AsRef<Path>, f: &KittiFrame, precision: Precision)
 
 /// Exports one DAIR-V2X-I frame into a KITTI-format layout as the BEVHeight/CoBEV converter
 /// does: the image file copied byte for byte to `image_2/{id}.{ext}` (keeping its extension;
-/// the reader accepts `.jpg`), camera labels converted by [`crate::dair::objects_to_kitti`],
+/// the reader accepts `.jpg`), camera labels converted by [`crate::formats::dair::objects_to_kitti`],
 /// the calib of [`kitti_calib_for`], and with `with_points` the cloud as `velodyne/{id}.bin`
 /// with intensity / 255 (as the reference writes it).
 pub fn export_dair_frame(
-    ds: &crate::dair::DairDataset,
+    ds: &crate::formats::dair::DairDataset,
     id: &str,
     out_root: impl AsRef<Path>,
-    conv: &crate::dair::KittiConversion,
+    conv: &crate::formats::dair::KittiConversion,
     with_points: bool,
 ) -> Result<()> {
     let out = out_root.as_ref();
@@ -328,10 +329,10 @@ pub fn export_dair_frame(
 /// the image re-encoded as `image_2/{new_id}.png`; label rows mapped by `class_map` (preset
 /// `rope3d-kitti`: truck and bus → Bus) with unmapped classes dropped, rows with
 /// x + y + z < 1e-8 dropped (in effect the 2D-only rows), truncated > 0 rewritten to 0 and the
-/// alpha > π fix of [`crate::rope3d::fix_angles`]; calib with P2 only plus R0_rect = I and
+/// alpha > π fix of [`crate::formats::rope3d::fix_angles`]; calib with P2 only plus R0_rect = I and
 /// Tr_velo_to_cam = the inverse of the denorm ground frame; the denorm copied.
 pub fn export_rope3d_frame(
-    ds: &crate::rope3d::Rope3dDataset,
+    ds: &crate::formats::rope3d::Rope3dDataset,
     token: &str,
     new_id: &str,
     out_root: impl AsRef<Path>,
@@ -357,7 +358,7 @@ pub fn export_rope3d_frame(
         if o.truncated > 0.0 {
             o.truncated = 0.0;
         }
-        crate::rope3d::fix_angles(&mut o);
+        crate::formats::rope3d::fix_angles(&mut o);
         labels.push(o);
     }
     write_frame(
