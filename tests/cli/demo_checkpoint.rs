@@ -16,10 +16,10 @@ use cobev_model::config::DetectorConfig;
 use cobev_synth::config::SynthConfig;
 
 const MIN_SCORE: f32 = 0.3;
-/// The fractions of near cars and pedestrians the checkpoint must find. When it was shipped it
-/// found 25 of 30 cars and 8 of 9 pedestrians (the checkpoint before it: 60 % of the cars was
-/// the bar, pedestrians were not checked).
-const CAR_FRACTION: f64 = 0.7;
+/// The fractions of near cars and pedestrians the checkpoint must find. The long recipe's
+/// checkpoint found 28 of 30 cars and 7 of 9 pedestrians when it was shipped (the 30-minute
+/// recipe's before it: 25 of 30 and 8 of 9, with the car bar at 70 %).
+const CAR_FRACTION: f64 = 0.8;
 const PED_FRACTION: f64 = 0.5;
 
 fn repo() -> PathBuf {
