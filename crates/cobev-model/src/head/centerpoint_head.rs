@@ -57,10 +57,35 @@ impl CountParams for ConvModule {
     }
 }
 
+/// What a SeparateHead branch predicts; [`Output::name`] is its parameter prefix (mmdet3d's
+/// `common_heads` key).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Output {
+    Reg,
+    Height,
+    Dim,
+    Rot,
+    Vel,
+    Heatmap,
+}
+
+impl Output {
+    pub fn name(self) -> &'static str {
+        match self {
+            Output::Reg => "reg",
+            Output::Height => "height",
+            Output::Dim => "dim",
+            Output::Rot => "rot",
+            Output::Vel => "vel",
+            Output::Heatmap => "heatmap",
+        }
+    }
+}
+
 /// One output branch of a SeparateHead: `{name}.0` (ConvModule) then `{name}.1` (Conv).
 #[derive(Debug, Clone)]
 pub struct HeadBranch {
-    pub name: &'static str,
+    pub output: Output,
     pub hidden: ConvModule,
     pub out: Conv2d,
 }
@@ -68,12 +93,6 @@ pub struct HeadBranch {
 impl HeadBranch {
     pub fn out_channels(&self) -> usize {
         self.out.out_channels()
-    }
-}
-
-impl ModuleT for HeadBranch {
-    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.out.forward(&self.hidden.forward_t(x, train)?)
     }
 }
 
@@ -125,20 +144,24 @@ impl SeparateHead {
         cfg: &HeadConfig,
         vb: VarBuilder,
     ) -> Result<SeparateHead> {
-        let mut outs: Vec<(&'static str, usize)> =
-            vec![("reg", 2), ("height", 1), ("dim", 3), ("rot", 2)];
+        let mut outs = vec![
+            (Output::Reg, 2),
+            (Output::Height, 1),
+            (Output::Dim, 3),
+            (Output::Rot, 2),
+        ];
         if cfg.velocity {
-            outs.push(("vel", 2));
+            outs.push((Output::Vel, 2));
         }
-        outs.push(("heatmap", n_cls));
+        outs.push((Output::Heatmap, n_cls));
         let k = cfg.final_kernel;
         let mut branches = Vec::with_capacity(outs.len());
-        for (name, out_c) in outs {
-            let bvb = vb.pp(name);
+        for (output, out_c) in outs {
+            let bvb = vb.pp(output.name());
             let hidden = ConvModule::new(in_c, cfg.head_conv, k, bvb.pp(0))?;
             let last = bvb.pp(1);
             let conv_cfg = Conv2dConfig::default().padding(k / 2).bias(true);
-            let out = if name == "heatmap" {
+            let out = if output == Output::Heatmap {
                 // Registering the bias first makes the conv pick up this initial value.
                 last.get_with_hints(out_c, "bias", Init::Const(cfg.init_bias))?;
                 Conv2d::new(cfg.head_conv, out_c, k, conv_cfg, last)?
@@ -151,7 +174,11 @@ impl SeparateHead {
                     last,
                 )?
             };
-            branches.push(HeadBranch { name, hidden, out });
+            branches.push(HeadBranch {
+                output,
+                hidden,
+                out,
+            });
         }
         Ok(SeparateHead { branches })
     }
@@ -171,13 +198,13 @@ impl SeparateHead {
                 b.out
                     .forward(&b.hidden.bn.forward_relu_t(&h.contiguous()?, train)?)?,
             );
-            match b.name {
-                "reg" => reg = y,
-                "height" => height = y,
-                "dim" => dim = y,
-                "rot" => rot = y,
-                "vel" => vel = y,
-                _ => heatmap = y,
+            match b.output {
+                Output::Reg => reg = y,
+                Output::Height => height = y,
+                Output::Dim => dim = y,
+                Output::Rot => rot = y,
+                Output::Vel => vel = y,
+                Output::Heatmap => heatmap = y,
             }
         }
         let missing = || candle_core::Error::Msg("SeparateHead: a branch is missing".into());

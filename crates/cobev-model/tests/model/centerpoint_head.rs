@@ -147,7 +147,7 @@ fn eval_mode_uses_running_statistics() {
     let a = head.forward_t(&x, false).unwrap();
     let s = head.shared_conv.conv.forward(&x).unwrap().relu().unwrap();
     let br = &head.task_heads[0].branches[0];
-    assert_eq!(br.name, "reg");
+    assert_eq!(br.output.name(), "reg");
     let b = br
         .out
         .forward(&br.hidden.conv.forward(&s).unwrap().relu().unwrap())
