@@ -99,16 +99,25 @@ fn available_memory() -> Option<u64> {
     kb.checked_mul(1024)
 }
 
-/// A detector with the weights of checkpoint `path` (a checkpoint folder or a file in it),
-/// after checking that the checkpoint was made for `cfg`.
-pub fn from_checkpoint(
+/// The folder and state of checkpoint `path` (a checkpoint folder or a file in it), after
+/// checking that it was made for `cfg` (the fields that do not shape the weights aside).
+pub fn checkpoint_for(
     path: &Path,
     cfg: &DetectorConfig,
-) -> Result<(VarMap, Detector, CheckpointState)> {
+) -> Result<(std::path::PathBuf, CheckpointState)> {
     let dir = checkpoint::resolve(path)?;
     let state = checkpoint::read_state(&dir)?;
     let model_json = serde_json::to_value(cfg).expect("configs serialise");
     checkpoint::check_config_ignoring(&dir, &state, &model_json, &NOT_IN_WEIGHTS)?;
+    Ok((dir, state))
+}
+
+/// A detector with the weights of checkpoint `path` (see [`checkpoint_for`]).
+pub fn from_checkpoint(
+    path: &Path,
+    cfg: &DetectorConfig,
+) -> Result<(VarMap, Detector, CheckpointState)> {
+    let (dir, state) = checkpoint_for(path, cfg)?;
     let (vm, det) = build(cfg, state.seed)?;
     // A distilled student's checkpoint also holds its training-only distill adapter.
     crate::checkpoint::load_detector_weights(&dir, &vm)?;

@@ -421,14 +421,7 @@ impl TrainingSetup {
     ) -> Result<()> {
         crate::model::check_training_memory(&cfg.model, varmap, self.opts.batch_size)?;
         if let (Some(init), false) = (&run.init_from, run.resume) {
-            let dir = checkpoint::resolve(init)?;
-            let st = checkpoint::read_state(&dir)?;
-            checkpoint::check_config_ignoring(
-                &dir,
-                &st,
-                &cfg.model_json(),
-                &crate::config::NOT_IN_WEIGHTS,
-            )?;
+            let (dir, _) = crate::model::checkpoint_for(init, &cfg.model)?;
             checkpoint::load_detector_weights(&dir, varmap)?;
             tracing::info!("initialised from {}", dir.display());
         }
