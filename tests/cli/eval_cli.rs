@@ -1,6 +1,6 @@
 //! `cobev eval` and `cobev analyze` through the real binary, on the reference fixtures.
 
-use cobev_data::fixtures::fixture_path;
+use cobev_testkit::fixtures::fixture_path;
 
 use crate::common::*;
 

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use crate::common::*;
 
 fn input(name: &str) -> PathBuf {
-    cobev_data::fixtures::fixture_path(format!("import/{name}"))
+    cobev_testkit::fixtures::fixture_path(format!("import/{name}"))
 }
 
 /// A training config over the synthetic set in `root/data`, whose model is `model.json`.

@@ -73,7 +73,7 @@ fn synth_then_inspect_a_frame() {
 
 #[test]
 fn inspect_the_real_rope3d_demo_frame() {
-    let root = cobev_data::fixtures::fixture_path("real/rope3d-demo");
+    let root = cobev_testkit::fixtures::fixture_path("real/rope3d-demo");
     let dir = tempfile::tempdir().unwrap();
     let png = dir.path().join("rope3d.png");
     let text = cobev(&[

@@ -33,6 +33,19 @@ pub fn rot_z(a: f64) -> Matrix3<f64> {
     Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
 }
 
+/// The axes of a level camera looking along ego +x, as a cam→ego rotation: camera x (right) is
+/// ego −y, camera y (down) is ego −z, camera z (forward) is ego +x.
+pub fn level_camera_axes() -> Matrix3<f64> {
+    Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0)
+}
+
+/// The cam→ego rotation of a camera turned by `yaw` about ego z, pitched down by `pitch` about
+/// the (turned) ego y, and rolled by `roll` about its optical axis (radians):
+/// `Rz(yaw)·Ry(pitch)·axes·Rz(roll)`.
+pub fn camera_rotation(yaw: f64, pitch: f64, roll: f64) -> Matrix3<f64> {
+    rot_z(yaw) * rot_y(pitch) * level_camera_axes() * rot_z(roll)
+}
+
 /// Builds `[R | t]` as a 4×4.
 pub fn rigid(r: &Matrix3<f64>, t: &Vec3) -> Mat4 {
     let mut m = Mat4::identity();
@@ -163,8 +176,10 @@ impl GroundPlane {
     /// rotation is `Rz·Rx·R_v`, mapping a virtual-frame vector v to (v_z, −v_x, −v_y).
     pub fn cam2ego(&self) -> Mat4 {
         let rv = self.sensor2virtual_rotation();
-        let virt2ego = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-        rigid(&(virt2ego * rv), &Vec3::new(0.0, 0.0, self.camera_height()))
+        rigid(
+            &(level_camera_axes() * rv),
+            &Vec3::new(0.0, 0.0, self.camera_height()),
+        )
     }
 
     /// The rotation the official Rope3D tools use to put a box's local frame on the ground,
@@ -186,6 +201,40 @@ pub struct CameraCalib {
 }
 
 impl CameraCalib {
+    /// A camera with intrinsics `k` at `position` (ego frame, m), oriented by
+    /// [`camera_rotation`]`(yaw, pitch, roll)` (radians).
+    pub fn roadside(
+        k: Matrix3<f64>,
+        image_size: (u32, u32),
+        position: Vec3,
+        yaw: f64,
+        pitch: f64,
+        roll: f64,
+    ) -> Self {
+        CameraCalib {
+            k,
+            cam2ego: rigid(&camera_rotation(yaw, pitch, roll), &position),
+            image_size,
+        }
+    }
+
+    /// The DAIR-V2X-I-like camera of the geometry fixtures (`tests/fixtures/reference/geometry/
+    /// dair_like`): the intrinsics of a real DAIR-V2X-I camera at 1920×1080, 6.5 m above the
+    /// ground, pitched 12.5° down, turned by 2° and rolled by 0.8°. `cobev bench`, the examples
+    /// and the tests use it where no calibration file is given.
+    pub fn dair_like() -> Self {
+        Self::roadside(
+            Matrix3::new(
+                2181.246, 0.0, 958.213, 0.0, 2176.518, 542.871, 0.0, 0.0, 1.0,
+            ),
+            (1920, 1080),
+            Vec3::new(0.35, -0.2, 6.5),
+            2f64.to_radians(),
+            12.5f64.to_radians(),
+            0.8f64.to_radians(),
+        )
+    }
+
     pub fn fx(&self) -> f64 {
         self.k[(0, 0)]
     }
@@ -482,26 +531,9 @@ mod tests {
     use super::*;
     use std::f64::consts::PI;
 
-    /// The synthetic DAIR-like camera of the geometry fixtures: 6.5 m high, pitched 12.5° down,
-    /// yaw 2°, roll 0.8°.
-    pub(crate) fn dair_like() -> CameraCalib {
-        let r0 = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-        let r = rot_z(2f64.to_radians())
-            * rot_y(12.5f64.to_radians())
-            * r0
-            * rot_z(0.8f64.to_radians());
-        CameraCalib {
-            k: Matrix3::new(
-                2181.246, 0.0, 958.213, 0.0, 2176.518, 542.871, 0.0, 0.0, 1.0,
-            ),
-            cam2ego: rigid(&r, &Vec3::new(0.35, -0.2, 6.5)),
-            image_size: (1920, 1080),
-        }
-    }
-
     #[test]
     fn ground_of_dair_like_camera() {
-        let c = dair_like();
+        let c = CameraCalib::dair_like();
         let g = c.ground();
         assert!((g.camera_height() - 6.5).abs() < 1e-12);
         assert!((g.normal.norm() - 1.0).abs() < 1e-12);
@@ -515,7 +547,7 @@ mod tests {
 
     #[test]
     fn sensor2virtual_maps_down_to_y() {
-        let g = dair_like().ground();
+        let g = CameraCalib::dair_like().ground();
         let rv = g.sensor2virtual_rotation();
         assert!((rv * g.down() - Vec3::y()).norm() < 1e-12);
         let level = GroundPlane::from_coeffs([0.0, -1.0, 0.0, 5.0]);
@@ -559,7 +591,7 @@ mod tests {
 
     #[test]
     fn box_round_trip_and_corners_agree() {
-        let c = dair_like();
+        let c = CameraCalib::dair_like();
         let b = EgoBox {
             center: Vec3::new(30.0, -4.0, 0.8),
             l: 4.5,
@@ -582,12 +614,14 @@ mod tests {
     #[test]
     fn ry_and_yaw_for_a_level_camera_looking_along_x() {
         // Camera at 5 m looking along ego +x, level: camera z = ego x, camera x = −ego y.
-        let r0 = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-        let c = CameraCalib {
-            k: Matrix3::identity(),
-            cam2ego: rigid(&r0, &Vec3::new(0.0, 0.0, 5.0)),
-            image_size: (100, 100),
-        };
+        let c = CameraCalib::roadside(
+            Matrix3::identity(),
+            (100, 100),
+            Vec3::new(0.0, 0.0, 5.0),
+            0.0,
+            0.0,
+            0.0,
+        );
         for yaw in [-3.0, -1.0, 0.0, 0.5, 2.0, PI] {
             let b = EgoBox {
                 center: Vec3::new(10.0, 1.0, 1.0),
@@ -614,7 +648,7 @@ mod tests {
 
     #[test]
     fn extent_and_truncation() {
-        let c = dair_like();
+        let c = CameraCalib::dair_like();
         let inside = EgoBox {
             center: Vec3::new(40.0, 0.0, 0.8),
             l: 4.0,

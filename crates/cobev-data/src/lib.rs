@@ -9,7 +9,6 @@ pub mod augmentation;
 pub mod classes;
 pub mod dataset;
 pub mod error;
-pub mod fixtures;
 pub mod footprint;
 pub mod formats;
 pub mod frames;

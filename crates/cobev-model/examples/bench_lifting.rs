@@ -17,7 +17,7 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use cobev_data::frames::{rigid, rot_y, rot_z, CameraCalib, Mat4, Vec3};
+use cobev_data::frames::{CameraCalib, Mat4};
 use cobev_model::bev::cfs::{Cfs3d, CfsFusion};
 use cobev_model::bev::partial_pillar_pooling::LiftingPlanner;
 use cobev_model::config::{CfsVariant, GridConfig};
@@ -25,7 +25,6 @@ use cobev_model::lifting::frustum::FrustumConfig;
 use cobev_model::lifting::lifting_geometry::LiftingCamera;
 use cobev_model::Convention;
 use cobev_ops::voxel_pooling::{voxel_pooling, voxel_pooling_naive};
-use nalgebra::Matrix3;
 use rand::{Rng, SeedableRng};
 
 const REPS: usize = 3;
@@ -48,16 +47,7 @@ const CASES: &[&str] = &[
 /// The DAIR-V2X-I-like camera of the fixtures: 6.5 m up, 12.5° down, yaw 2°, roll 0.8°, the
 /// released ida (0.8) and bda = I.
 fn camera() -> LiftingCamera {
-    let r0 = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-    let r =
-        rot_z(2f64.to_radians()) * rot_y(12.5f64.to_radians()) * r0 * rot_z(0.8f64.to_radians());
-    let calib = CameraCalib {
-        k: Matrix3::new(
-            2181.246, 0.0, 958.213, 0.0, 2176.518, 542.871, 0.0, 0.0, 1.0,
-        ),
-        cam2ego: rigid(&r, &Vec3::new(0.35, -0.2, 6.5)),
-        image_size: (1920, 1080),
-    };
+    let calib = CameraCalib::dair_like();
     let mut ida = Mat4::identity();
     ida[(0, 0)] = 0.8;
     ida[(1, 1)] = 0.8;

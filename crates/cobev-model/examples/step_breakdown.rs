@@ -12,7 +12,7 @@ use std::time::Instant;
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use cobev_data::augmentation::augment::{BdaParams, IdaParams};
-use cobev_data::frames::{rigid, rot_y, rot_z, CameraCalib, Vec3};
+use cobev_data::frames::{CameraCalib, Vec3};
 use cobev_model::config::DetectorConfig;
 use cobev_model::detector::Detector;
 use cobev_model::lifting::lifting_geometry::LiftingCamera;
@@ -22,13 +22,14 @@ const REPS: usize = 3;
 
 fn camera() -> CameraCalib {
     // A roadside camera 6.5 m up, pitched 12° down, looking along ego +x.
-    let axes = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-    let r = rot_z(0.0) * rot_y(12f64.to_radians()) * axes;
-    CameraCalib {
-        k: Matrix3::new(700.0, 0.0, 320.0, 0.0, 700.0, 180.0, 0.0, 0.0, 1.0),
-        cam2ego: rigid(&r, &Vec3::new(0.0, 0.0, 6.5)),
-        image_size: (640, 360),
-    }
+    CameraCalib::roadside(
+        Matrix3::new(700.0, 0.0, 320.0, 0.0, 700.0, 180.0, 0.0, 0.0, 1.0),
+        (640, 360),
+        Vec3::new(0.0, 0.0, 6.5),
+        0.0,
+        12f64.to_radians(),
+        0.0,
+    )
 }
 
 /// Median forward and backward seconds of `f` on a detached copy of `x`.

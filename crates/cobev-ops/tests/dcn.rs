@@ -3,9 +3,9 @@
 //! offsets, and finite-difference gradient checks in f64.
 
 use candle_core::{DType, Device, Tensor, Var};
-use cobev_data::fixtures::fixture_path;
 use cobev_ops::dcn::{deform_conv2d, DeformConv2dConfig};
 use cobev_ops::gradcheck::{check_gradients, seeded_randn, seeded_uniform, GradCheckConfig};
+use cobev_testkit::fixtures::fixture_path;
 use std::collections::HashMap;
 
 fn load(rel: &str) -> HashMap<String, Tensor> {

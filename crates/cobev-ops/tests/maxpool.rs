@@ -2,9 +2,9 @@
 //! tie rule, and finite-difference gradient checks in f64 (candle's own max_pool2d fails them).
 
 use candle_core::{DType, Device, Tensor, Var};
-use cobev_data::fixtures::fixture_path;
 use cobev_ops::gradcheck::{check_gradients, seeded_randn, GradCheckConfig};
 use cobev_ops::maxpool::{max_pool2d, MaxPool2dConfig};
+use cobev_testkit::fixtures::fixture_path;
 
 #[test]
 fn resnet_stem_pool_matches_torchvision() {

@@ -9,7 +9,7 @@ use std::time::Instant;
 use candle_core::{DType, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use cobev_data::augmentation::augment::{BdaParams, IdaParams};
-use cobev_data::frames::{rigid, rot_y, CameraCalib, Vec3};
+use cobev_data::frames::CameraCalib;
 use cobev_model::batch::Batch;
 use cobev_model::config::DetectorConfig;
 use cobev_model::detector::Detector;
@@ -22,7 +22,6 @@ use cobev_ops::conv2d::bench::{
 };
 use cobev_ops::conv2d::{set_conv_backend, ConvBackend};
 use indicatif::{ProgressBar, ProgressStyle};
-use nalgebra::Matrix3;
 
 use crate::error::{PipelineError, Result};
 
@@ -169,7 +168,7 @@ impl Net {
 }
 
 /// The DAIR-V2X-I R50 detector (`configs/dair_r50_128x128.json`) with random weights and one
-/// random 864×1536 image from a DAIR-like camera (6.5 m high, pitched 12.5°).
+/// random 864×1536 image from the DAIR-like camera ([`CameraCalib::dair_like`]).
 fn paper_detector() -> Result<(Detector, Batch, VarMap)> {
     let cfg = DetectorConfig::from_json(
         include_str!("../../../configs/dair_r50_128x128.json"),
@@ -180,15 +179,7 @@ fn paper_detector() -> Result<(Detector, Batch, VarMap)> {
         cfg.clone(),
         VarBuilder::from_varmap(&vars, DType::F32, &crate::device::current()),
     )?;
-    let r0 = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-    let calib = CameraCalib {
-        k: Matrix3::new(2181.2, 0.0, 958.2, 0.0, 2176.5, 542.9, 0.0, 0.0, 1.0),
-        cam2ego: rigid(
-            &(rot_y(12.5f64.to_radians()) * r0),
-            &Vec3::new(0.0, 0.0, 6.5),
-        ),
-        image_size: (1920, 1080),
-    };
+    let calib = CameraCalib::dair_like();
     let [h, w] = cfg.frustum.final_dim;
     let ida = IdaParams::test_time((1920, 1080), [h as u32, w as u32], [0.0, 0.0]);
     let cam = LiftingCamera::new(calib, ida.matrix(), BdaParams::IDENTITY.matrix())

@@ -342,7 +342,7 @@ mod tests {
     fn real_rope3d_frame_ground_truth_and_rope_score() {
         use cobev_data::dataset::{DatasetSpec, Source};
         use cobev_data::formats::rope3d::Rope3dDataset;
-        let root = cobev_data::fixtures::fixture_path("real/rope3d-demo");
+        let root = cobev_testkit::fixtures::fixture_path("real/rope3d-demo");
         let d = Rope3dDataset::open(&root).unwrap();
         let token = d.tokens()[0].clone();
         // rope2kitti: car → Car; cyclist, motorcyclist, tricyclist → Cyclist; pedestrian;

@@ -448,14 +448,16 @@ mod memory_tests {
         // A detection equal to a DAIR-V2X-I object must get the rotation_y (and alpha) the
         // benchmark's ground-truth converter writes for that object.
         use cobev_data::formats::dair::{objects_to_kitti, DairObject, KittiConversion};
-        use cobev_data::frames::{rigid, rot_y, rot_z, wrap_angle, CameraCalib, EgoBox, Vec3};
+        use cobev_data::frames::{wrap_angle, CameraCalib, EgoBox, Vec3};
         use cobev_model::head::decode::{to_kitti, Detection};
-        let r0 = nalgebra::Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-        let calib = CameraCalib {
-            k: nalgebra::Matrix3::new(500.0, 0.0, 320.0, 0.0, 500.0, 180.0, 0.0, 0.0, 1.0),
-            cam2ego: rigid(&(rot_z(0.05) * rot_y(0.2) * r0), &Vec3::new(0.2, -0.3, 7.0)),
-            image_size: (640, 360),
-        };
+        let calib = CameraCalib::roadside(
+            nalgebra::Matrix3::new(500.0, 0.0, 320.0, 0.0, 500.0, 180.0, 0.0, 0.0, 1.0),
+            (640, 360),
+            Vec3::new(0.2, -0.3, 7.0),
+            0.05,
+            0.2,
+            0.0,
+        );
         let cfg = DetectorConfig::default();
         let names = cfg.head.class_names();
         let car = names.iter().position(|c| c == "car").unwrap();

@@ -11,7 +11,7 @@ use cobev_data::formats::dair::{
 };
 use cobev_data::formats::image_io::write_rgb;
 use cobev_data::formats::kitti::KittiObject;
-use cobev_data::frames::{bbox_of, clip_bbox, rigid, rot_x, CameraCalib, EgoBox, Vec3};
+use cobev_data::frames::{bbox_of, clip_bbox, CameraCalib, EgoBox, Vec3};
 use image::{Rgb, RgbImage};
 use nalgebra::Matrix3;
 
@@ -20,15 +20,14 @@ use crate::inference::{ground_truth, InferFrame, Predictor};
 
 /// A camera 6 m above the ground, looking along ego +x, pitched 12° down; 640×360 px.
 pub fn camera() -> CameraCalib {
-    // Columns: camera x (right) → ego −y, camera y (down) → ego −z, camera z → ego +x.
-    let level = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-    // Rx(−θ) turns the optical axis (0, 0, 1) to (0, sin θ, cos θ): down, as y points down.
-    let r = level * rot_x((-12.0f64).to_radians());
-    CameraCalib {
-        k: Matrix3::new(500.0, 0.0, 320.0, 0.0, 500.0, 180.0, 0.0, 0.0, 1.0),
-        cam2ego: rigid(&r, &Vec3::new(0.0, 0.0, 6.0)),
-        image_size: (640, 360),
-    }
+    CameraCalib::roadside(
+        Matrix3::new(500.0, 0.0, 320.0, 0.0, 500.0, 180.0, 0.0, 0.0, 1.0),
+        (640, 360),
+        Vec3::new(0.0, 0.0, 6.0),
+        0.0,
+        12f64.to_radians(),
+        0.0,
+    )
 }
 
 /// Writes `n` frames (ids 000000…) with a split file `split.json` (every other frame in val)

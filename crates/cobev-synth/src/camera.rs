@@ -1,7 +1,7 @@
 //! The fixed roadside camera of an intersection: pose in the ego (= DAIR virtual-LiDAR) frame and
 //! pinhole intrinsics, sampled per intersection.
 
-use cobev_data::frames::{rigid, rot_y, rot_z, CameraCalib, Vec3};
+use cobev_data::frames::{camera_rotation, rigid, CameraCalib, Vec3};
 use nalgebra::Matrix3;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -83,11 +83,11 @@ impl CameraRig {
     /// cam→ego rotation: yaw about ego z, then pitch down about the (yawed) ego y, then the
     /// camera axes (z forward, x right, y down), then roll about the optical axis.
     pub fn cam2ego_rotation(&self) -> Matrix3<f64> {
-        let axes = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-        rot_z(self.yaw_deg.to_radians())
-            * rot_y(self.pitch_deg.to_radians())
-            * axes
-            * rot_z(self.roll_deg.to_radians())
+        camera_rotation(
+            self.yaw_deg.to_radians(),
+            self.pitch_deg.to_radians(),
+            self.roll_deg.to_radians(),
+        )
     }
 
     /// Optical centre in the ego frame.

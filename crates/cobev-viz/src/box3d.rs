@@ -137,16 +137,16 @@ pub fn draw_tag(img: &mut RgbImage, x: f64, y: f64, text: &str, bg: Rgb<u8>, sca
 #[cfg(test)]
 mod tests {
     use super::*;
-    use cobev_data::frames::{rigid, rot_y, rot_z};
 
     fn camera() -> CameraCalib {
-        let r0 = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-        let r = rot_z(0.0) * rot_y(12f64.to_radians()) * r0;
-        CameraCalib {
-            k: Matrix3::new(400.0, 0.0, 320.0, 0.0, 400.0, 180.0, 0.0, 0.0, 1.0),
-            cam2ego: rigid(&r, &Vec3::new(0.0, 0.0, 6.0)),
-            image_size: (640, 360),
-        }
+        CameraCalib::roadside(
+            Matrix3::new(400.0, 0.0, 320.0, 0.0, 400.0, 180.0, 0.0, 0.0, 1.0),
+            (640, 360),
+            Vec3::new(0.0, 0.0, 6.0),
+            0.0,
+            12f64.to_radians(),
+            0.0,
+        )
     }
 
     #[test]

@@ -226,17 +226,19 @@ fn panel(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use cobev_data::frames::{rigid, rot_y, Vec3};
+    use cobev_data::frames::Vec3;
     use nalgebra::Matrix3;
 
     #[test]
     fn panel_has_both_halves_and_draws_the_boxes() {
-        let r0 = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-        let calib = CameraCalib {
-            k: Matrix3::new(500.0, 0.0, 320.0, 0.0, 500.0, 180.0, 0.0, 0.0, 1.0),
-            cam2ego: rigid(&(rot_y(12f64.to_radians()) * r0), &Vec3::new(0.0, 0.0, 7.0)),
-            image_size: (640, 360),
-        };
+        let calib = CameraCalib::roadside(
+            Matrix3::new(500.0, 0.0, 320.0, 0.0, 500.0, 180.0, 0.0, 0.0, 1.0),
+            (640, 360),
+            Vec3::new(0.0, 0.0, 7.0),
+            0.0,
+            12f64.to_radians(),
+            0.0,
+        );
         let img = RgbImage::from_pixel(640, 360, Rgb([0, 0, 0]));
         let car = EgoBox {
             center: Vec3::new(30.0, 2.0, 0.75),

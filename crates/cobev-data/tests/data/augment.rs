@@ -5,8 +5,8 @@ use cobev_data::augmentation::augment::{
     AugmentConfig, BdaAugConfig, BdaParams, IdaAugConfig, IdaParams, IdaRandomConfig,
 };
 use cobev_data::augmentation::params::{aug_rng, RngStream};
-use cobev_data::fixtures::fixture_path;
 use cobev_data::frames::{transform_point, wrap_angle, EgoBox, Mat4, Vec3};
+use cobev_testkit::fixtures::fixture_path;
 use image::{Rgb, RgbImage};
 use nalgebra::Vector2;
 use safetensors::{Dtype, SafeTensors};

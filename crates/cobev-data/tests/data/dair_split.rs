@@ -1,8 +1,8 @@
 //! The official DAIR-V2X-I single-infrastructure split files parse with the documented sizes,
 //! and the writer reproduces them byte for byte.
 
-use cobev_data::fixtures::fixture_path;
 use cobev_data::formats::dair::{read_splits, write_splits};
+use cobev_testkit::fixtures::fixture_path;
 
 fn check_ids(ids: &[String]) {
     for id in ids {

@@ -5,17 +5,11 @@
 
 use cobev_data::formats::dair::{objects_to_kitti, DairObject, KittiConversion, RyConvention};
 use cobev_data::frames::{
-    rigid, rot_x, rot_y, rot_z, ry_bevheight_dair, transform_point, wrap_angle, CamBox,
-    CameraCalib, EgoBox, GroundPlane, Vec3,
+    camera_rotation, level_camera_axes, rigid, rot_x, rot_z, ry_bevheight_dair, transform_point,
+    wrap_angle, CamBox, CameraCalib, EgoBox, GroundPlane, Vec3,
 };
 use nalgebra::Matrix3;
 use proptest::prelude::*;
-
-/// ego → camera-axes rotation of a camera looking along ego +x (camera z = ego x, camera x =
-/// −ego y, camera y = −ego z), as a cam→ego rotation.
-fn r0() -> Matrix3<f64> {
-    Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0)
-}
 
 prop_compose! {
     /// A roadside camera: 2–20 m high, pitched 0–45° down, any yaw, rolled up to ±5°.
@@ -23,8 +17,7 @@ prop_compose! {
         h in 2.0..20.0f64, pitch in 0.0..45.0f64, yaw in -180.0..180.0f64, roll in -5.0..5.0f64,
         x in -5.0..5.0f64, y in -5.0..5.0f64, fx in 500.0..4000.0f64, fy_ratio in 0.9..1.1f64,
     ) -> CameraCalib {
-        let r = rot_z(yaw.to_radians()) * rot_y(pitch.to_radians()) * r0()
-            * rot_z(roll.to_radians());
+        let r = camera_rotation(yaw.to_radians(), pitch.to_radians(), roll.to_radians());
         CameraCalib {
             k: Matrix3::new(fx, 0.0, 960.0, 0.0, fx * fy_ratio, 540.0, 0.0, 0.0, 1.0),
             cam2ego: rigid(&r, &Vec3::new(x, y, h)),
@@ -92,7 +85,7 @@ proptest! {
     ) {
         let c = CameraCalib {
             k: Matrix3::identity(),
-            cam2ego: rigid(&r0(), &Vec3::new(x, y, h)),
+            cam2ego: rigid(&level_camera_axes(), &Vec3::new(x, y, h)),
             image_size: (1920, 1080),
         };
         prop_assert!(wrap_angle(b.to_cam(&c).ry - ry_bevheight_dair(b.yaw)).abs() < 1e-12);

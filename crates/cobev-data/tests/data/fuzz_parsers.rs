@@ -3,14 +3,14 @@
 //! flips, insertions, deletions, tokens replaced by extreme numbers, NaN, huge counts). Each
 //! parser must return `Ok` or an `Err` — never panic, abort, hang or allocate what the input
 //! announces. `FUZZ_CASES` (default 300 per target) or `FUZZ_SECONDS` sets how long each target
-//! runs (`fuzz_budget.rs`); docs/testing.md records the runs.
+//! runs (`cobev_testkit::fuzz`); docs/testing.md records the runs.
 
 use std::path::Path;
 
 use cobev_data::formats::{dair, kitti, pcd, rope3d};
 use proptest::prelude::*;
 
-use crate::fuzz_budget::Budget;
+use cobev_testkit::fuzz::Budget;
 
 /// Runs `test` on values of `strategy` within the target's budget. By case count it is a
 /// proptest run (a panic is shrunk to a minimal input); by time (`FUZZ_SECONDS`) values are

@@ -1,8 +1,6 @@
 //! cobev-data's integration tests as one test binary (each file a module). Run one file's tests
 //! with `cargo test -p cobev-data --test data <file>::`.
 
-mod fuzz_budget;
-
 mod augment;
 mod dair_split;
 mod frame_props;

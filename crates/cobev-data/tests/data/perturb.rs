@@ -7,29 +7,21 @@ use cobev_data::augmentation::perturb::{
     CameraPerturbation, PerturbConfig, PerturbFactors, WarpMethod,
 };
 use cobev_data::augmentation::warp::apply_homography;
-use cobev_data::frames::{rigid, rot_y, rot_z, transform_point, CameraCalib, Vec3};
+use cobev_data::frames::{rigid, transform_point, CameraCalib, Vec3};
 use image::RgbImage;
-use nalgebra::{Matrix3, Vector2};
+use nalgebra::Vector2;
 
 /// The synthetic DAIR-like camera of the geometry fixtures (6.5 m high, pitched 12.5° down,
 /// yaw 2°, roll 0.8°; `fixtures/geometry/dair_like/meta.json`), optionally at a reduced
 /// resolution (K scaled about the pixel-centre origin).
 fn dair_like(scale: f64) -> CameraCalib {
-    let r0 = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-    let r =
-        rot_z(2f64.to_radians()) * rot_y(12.5f64.to_radians()) * r0 * rot_z(0.8f64.to_radians());
-    let mut k = Matrix3::new(
-        2181.246, 0.0, 958.213, 0.0, 2176.518, 542.871, 0.0, 0.0, 1.0,
-    );
-    for c in 0..3 {
-        k[(0, c)] *= scale;
-        k[(1, c)] *= scale;
+    let mut c = CameraCalib::dair_like();
+    for j in 0..3 {
+        c.k[(0, j)] *= scale;
+        c.k[(1, j)] *= scale;
     }
-    CameraCalib {
-        k,
-        cam2ego: rigid(&r, &Vec3::new(0.35, -0.2, 6.5)),
-        image_size: ((1920.0 * scale) as u32, (1080.0 * scale) as u32),
-    }
+    c.image_size = ((1920.0 * scale) as u32, (1080.0 * scale) as u32);
+    c
 }
 
 /// Ego points on and above the ground over the field of view.

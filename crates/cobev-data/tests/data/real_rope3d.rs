@@ -3,9 +3,9 @@
 //! projections reproduce the labelled 2D boxes, and the extrinsics yaml agrees with the denorm.
 
 use cobev_data::dataset::{DatasetFormat, DatasetSpec};
-use cobev_data::fixtures::fixture_path;
 use cobev_data::formats::rope3d::{Rope3dDataset, Rope3dProtocol, Rope3dSplit};
 use cobev_data::frames::{image_extent, transform_point, Vec3};
+use cobev_testkit::fixtures::fixture_path;
 use std::collections::BTreeMap;
 
 const TOKEN: &str = "148711_yz2n151d20211124air_420_1637216135_1637217683_60_obstacle";

@@ -3,17 +3,15 @@
 
 use cobev_data::formats::dair::{self, DairDataset, DairFrameFiles, DairObject, Splits};
 use cobev_data::formats::image_io;
-use cobev_data::frames::{rigid, rot_y, rot_z, CameraCalib, EgoBox, Vec3};
+use cobev_data::frames::{CameraCalib, EgoBox, Vec3};
 use cobev_data::sample::LabelSource;
 use nalgebra::Matrix3;
 
 fn camera() -> CameraCalib {
-    let r0 = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-    let r = rot_z(1.7f64.to_radians()) * rot_y(11.0f64.to_radians()) * r0;
-    CameraCalib {
-        // A real DAIR-V2X-I camera scaled by 1/30 to the 64×36 test images (the input policy
-        // requires the principal point to fit the image size).
-        k: Matrix3::new(
+    // A real DAIR-V2X-I camera scaled by 1/30 to the 64×36 test images (the input policy
+    // requires the principal point to fit the image size).
+    CameraCalib::roadside(
+        Matrix3::new(
             2183.375019 / 30.0,
             0.0,
             940.590363 / 30.0,
@@ -24,9 +22,12 @@ fn camera() -> CameraCalib {
             0.0,
             1.0,
         ),
-        cam2ego: rigid(&r, &Vec3::new(0.1, 0.3, 5.9)),
-        image_size: (64, 36),
-    }
+        (64, 36),
+        Vec3::new(0.1, 0.3, 5.9),
+        1.7f64.to_radians(),
+        11.0f64.to_radians(),
+        0.0,
+    )
 }
 
 fn objects() -> Vec<DairObject> {
@@ -489,7 +490,8 @@ fn rope3d_demo_exports_to_a_kitti_layout() {
     use cobev_data::sample::ClassList;
 
     let token = "148711_yz2n151d20211124air_420_1637216135_1637217683_60_obstacle";
-    let ds = Rope3dDataset::open(cobev_data::fixtures::fixture_path("real/rope3d-demo")).unwrap();
+    let ds =
+        Rope3dDataset::open(cobev_testkit::fixtures::fixture_path("real/rope3d-demo")).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let map = ClassMap::preset("rope3d-kitti").unwrap();
     export_rope3d_frame(&ds, token, "000000", dir.path(), &map).unwrap();

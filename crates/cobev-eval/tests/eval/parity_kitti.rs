@@ -5,12 +5,12 @@
 
 use std::path::{Path, PathBuf};
 
-use cobev_data::fixtures::fixture_path;
 use cobev_eval::config::IdsFrom;
 use cobev_eval::kitti_ap::prepare_frames;
 use cobev_eval::{
     evaluate, load_for_config, ApMetric, EvalConfig, FolderSpec, FrameLabels, Metric,
 };
+use cobev_testkit::fixtures::fixture_path;
 use serde_json::Value;
 
 /// Every set of the fixture folder (set_a, and edge sets if present).

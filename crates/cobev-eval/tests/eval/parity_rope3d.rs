@@ -4,11 +4,11 @@
 
 use std::path::PathBuf;
 
-use cobev_data::fixtures::fixture_path;
 use cobev_eval::config::{IdsFrom, Rope3dConfig};
 use cobev_eval::labels::{load_folders, FolderSpec};
 use cobev_eval::rope3d::evaluate_similarity;
 use cobev_eval::{evaluate, EvalConfig};
+use cobev_testkit::fixtures::fixture_path;
 use serde_json::Value;
 
 fn set_dir() -> PathBuf {

@@ -323,17 +323,18 @@ pub fn dair_calib(
 mod tests {
     use super::*;
     use crate::lifting::frustum::FrustumConfig;
-    use cobev_data::frames::{project, rigid, rot_y, rot_z, transform_point};
+    use cobev_data::frames::{project, rigid, rot_z, transform_point};
 
     /// A camera unlike the fixtures: 4.2 m high, pitched 20° down, yawed and rolled.
     fn odd_camera() -> CameraCalib {
-        let r0 = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-        let r = rot_z(-0.4) * rot_y(20f64.to_radians()) * r0 * rot_z(-3f64.to_radians());
-        CameraCalib {
-            k: Matrix3::new(1500.0, 0.0, 970.0, 0.0, 1490.0, 530.0, 0.0, 0.0, 1.0),
-            cam2ego: rigid(&r, &Vec3::new(1.0, 2.0, 4.2)),
-            image_size: (1920, 1080),
-        }
+        CameraCalib::roadside(
+            Matrix3::new(1500.0, 0.0, 970.0, 0.0, 1490.0, 530.0, 0.0, 0.0, 1.0),
+            (1920, 1080),
+            Vec3::new(1.0, 2.0, 4.2),
+            -0.4,
+            20f64.to_radians(),
+            -3f64.to_radians(),
+        )
     }
 
     fn ida_rot() -> Mat4 {

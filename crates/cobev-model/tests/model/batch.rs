@@ -4,37 +4,27 @@
 use candle_core::Device;
 use cobev_data::augmentation::augment::{BdaParams, IdaParams};
 use cobev_data::classes::ClassMap;
-use cobev_data::frames::{rigid, rot_y, rot_z, CameraCalib, EgoBox, Vec3};
+use cobev_data::frames::{CameraCalib, EgoBox, Vec3};
 use cobev_data::sample::{ClassList, Sample, SampleObject};
 use cobev_model::batch::{Batch, SampleAugmentation};
 use cobev_model::config::DetectorConfig;
 use image::{Rgb, RgbImage};
-use nalgebra::Matrix3;
 
 fn tiny() -> DetectorConfig {
     let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/tiny.json");
     DetectorConfig::from_json_file(p).unwrap()
 }
 
+/// The fixtures' DAIR-like camera seen at w×h.
 fn calib(w: u32, h: u32) -> CameraCalib {
-    let r0 = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-    let r = rot_z(2f64.to_radians()) * rot_y(12.5f64.to_radians()) * r0;
+    let mut c = CameraCalib::dair_like();
     let s = w as f64 / 1920.0;
-    CameraCalib {
-        k: Matrix3::new(
-            2181.2 * s,
-            0.0,
-            958.2 * s,
-            0.0,
-            2176.5 * s,
-            542.9 * s,
-            0.0,
-            0.0,
-            1.0,
-        ),
-        cam2ego: rigid(&r, &Vec3::new(0.35, -0.2, 6.5)),
-        image_size: (w, h),
+    for j in 0..3 {
+        c.k[(0, j)] *= s;
+        c.k[(1, j)] *= s;
     }
+    c.image_size = (w, h);
+    c
 }
 
 fn object(raw: &str, classes: &ClassList, b: Option<EgoBox>) -> SampleObject {

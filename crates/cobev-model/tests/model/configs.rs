@@ -9,13 +9,12 @@ use std::path::PathBuf;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use cobev_data::augmentation::augment::{BdaParams, IdaParams};
-use cobev_data::frames::{rigid, rot_y, rot_z, CameraCalib, Vec3};
+use cobev_data::frames::CameraCalib;
 use cobev_model::batch::Batch;
 use cobev_model::config::{DetectorConfig, FusionMethod, LiftingMode};
 use cobev_model::detector::{parameter_table, varmap_table, Detector};
 use cobev_model::lifting::lifting_geometry::LiftingCamera;
 use cobev_model::nn::CountParams;
-use nalgebra::Matrix3;
 
 fn config(name: &str) -> DetectorConfig {
     let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -144,24 +143,19 @@ fn single_branch_modes_build_only_their_branch() {
         .any(|k| k.contains("depth_height_net.height")));
 }
 
-fn camera() -> CameraCalib {
-    let r0 = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-    let r = rot_z(2f64.to_radians()) * rot_y(12.5f64.to_radians()) * r0;
-    CameraCalib {
-        k: Matrix3::new(
-            2181.246, 0.0, 958.213, 0.0, 2176.518, 542.871, 0.0, 0.0, 1.0,
-        ),
-        cam2ego: rigid(&r, &Vec3::new(0.35, -0.2, 6.5)),
-        image_size: (1920, 1080),
-    }
-}
-
 /// A batch of random images for a config (no ground truth).
 fn random_batch(cfg: &DetectorConfig, b: usize) -> Batch {
     let [h, w] = cfg.frustum.final_dim;
     let ida = IdaParams::test_time((1920, 1080), [h as u32, w as u32], [0.0, 0.0]);
     let cams: Vec<LiftingCamera> = (0..b)
-        .map(|_| LiftingCamera::new(camera(), ida.matrix(), BdaParams::IDENTITY.matrix()).unwrap())
+        .map(|_| {
+            LiftingCamera::new(
+                CameraCalib::dair_like(),
+                ida.matrix(),
+                BdaParams::IDENTITY.matrix(),
+            )
+            .unwrap()
+        })
         .collect();
     let vecs: Vec<f32> = cams
         .iter()

@@ -7,14 +7,13 @@
 use crate::module_gradcheck::{assert_all_touched, check_module_params};
 use candle_core::{Device, Tensor};
 use cobev_data::augmentation::augment::{BdaParams, IdaParams};
-use cobev_data::frames::{rigid, rot_y, rot_z, CameraCalib, EgoBox, Vec3};
+use cobev_data::frames::{CameraCalib, EgoBox, Vec3};
 use cobev_model::batch::Batch;
 use cobev_model::config::{DetectorConfig, LiftingMode};
 use cobev_model::detector::Detector;
 use cobev_model::head::targets::GtObject;
 use cobev_model::lifting::lifting_geometry::LiftingCamera;
 use cobev_ops::gradcheck::seeded_uniform;
-use nalgebra::Matrix3;
 
 fn micro(mode: LiftingMode) -> DetectorConfig {
     let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/tiny.json");
@@ -50,18 +49,6 @@ fn micro(mode: LiftingMode) -> DetectorConfig {
     c
 }
 
-fn camera() -> CameraCalib {
-    let r0 = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-    let r = rot_z(2f64.to_radians()) * rot_y(12.5f64.to_radians()) * r0;
-    CameraCalib {
-        k: Matrix3::new(
-            2181.246, 0.0, 958.213, 0.0, 2176.518, 542.871, 0.0, 0.0, 1.0,
-        ),
-        cam2ego: rigid(&r, &Vec3::new(0.35, -0.2, 6.5)),
-        image_size: (1920, 1080),
-    }
-}
-
 fn batch(cfg: &DetectorConfig, images: Tensor) -> Batch {
     let [h, w] = cfg.frustum.final_dim;
     let ida = IdaParams::test_time((1920, 1080), [h as u32, w as u32], [0.0, 0.0]);
@@ -74,7 +61,7 @@ fn batch(cfg: &DetectorConfig, images: Tensor) -> Batch {
     ];
     let cams: Vec<LiftingCamera> = bdas
         .iter()
-        .map(|b| LiftingCamera::new(camera(), ida.matrix(), b.matrix()).unwrap())
+        .map(|b| LiftingCamera::new(CameraCalib::dair_like(), ida.matrix(), b.matrix()).unwrap())
         .collect();
     let vecs: Vec<f64> = cams.iter().flat_map(|c| c.camera_vector()).collect();
     let o = |x: f64, y: f64, l: f64, w: f64, label: usize| GtObject {

@@ -27,7 +27,7 @@ fn planner(meta: &Value, cache: usize) -> LiftingPlanner {
 fn raw_calib(case: &str, meta: &Value) -> CameraCalib {
     let wh: Vec<u32> = serde_json::from_value(meta["raw"]["image_wh"].clone()).unwrap();
     if case.starts_with("rope3d") {
-        let real = cobev_data::fixtures::fixture_path("real/rope3d-demo");
+        let real = cobev_testkit::fixtures::fixture_path("real/rope3d-demo");
         let k = rope3d::read_k(real.join(format!("calib/{ROPE3D_TOKEN}.txt"))).unwrap();
         let ground = rope3d::read_denorm(real.join(format!("denorm/{ROPE3D_TOKEN}.txt"))).unwrap();
         CameraCalib {

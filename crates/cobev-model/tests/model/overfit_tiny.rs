@@ -23,7 +23,7 @@ use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use cobev_data::classes::ClassMap;
 use cobev_data::dataset::Source;
 use cobev_data::formats::dair::DairDataset;
-use cobev_data::frames::{rigid, CameraCalib, EgoBox, Vec3};
+use cobev_data::frames::{level_camera_axes, rigid, CameraCalib, EgoBox, Vec3};
 use cobev_data::sample::SampleOptions;
 use cobev_eval::iou::{bev_and_3d_iou, Box3d};
 use cobev_model::batch::{Batch, SampleAugmentation};
@@ -77,10 +77,9 @@ fn reseed(vm: &VarMap, seed: u64) {
 /// A level camera looking along ego +x: its KITTI boxes are the ego boxes with exactly
 /// vertical y, so the camera-frame 3D IoU of `cobev-eval` is the ego-frame 3D IoU.
 fn level_view() -> CameraCalib {
-    let r0 = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
     CameraCalib {
         k: Matrix3::identity(),
-        cam2ego: rigid(&r0, &Vec3::new(0.0, 0.0, 10.0)),
+        cam2ego: rigid(&level_camera_axes(), &Vec3::new(0.0, 0.0, 10.0)),
         image_size: (1, 1),
     }
 }

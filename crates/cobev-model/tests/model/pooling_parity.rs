@@ -15,7 +15,7 @@ use std::sync::Arc;
 use crate::common::*;
 use candle_core::{DType, Device, Tensor};
 use cobev_data::augmentation::augment::{BdaParams, IdaParams};
-use cobev_data::frames::{rigid, rot_y, rot_z, CameraCalib, Vec3};
+use cobev_data::frames::{camera_rotation, rigid, CameraCalib, Vec3};
 use cobev_model::bev::partial_pillar_pooling::{LiftingPlanner, VoxelGrid};
 use cobev_model::lifting::lifting_geometry::LiftingCamera;
 use cobev_model::Convention;
@@ -29,8 +29,7 @@ use serde_json::Value;
 fn camera(meta: &Value, b: usize, n: usize) -> LiftingCamera {
     let c = &meta["cameras"][b][n];
     let deg = |k: &str| c[k].as_f64().unwrap().to_radians();
-    let r0 = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-    let r = rot_z(deg("yaw_deg")) * rot_y(deg("pitch_down_deg")) * r0 * rot_z(deg("roll_deg"));
+    let r = camera_rotation(deg("yaw_deg"), deg("pitch_down_deg"), deg("roll_deg"));
     let xy: Vec<f64> = serde_json::from_value(c["cam_xy"].clone()).unwrap();
     let t = Vec3::new(xy[0], xy[1], c["height"].as_f64().unwrap());
     let kv: Vec<Vec<f64>> = serde_json::from_value(meta["K"].clone()).unwrap();

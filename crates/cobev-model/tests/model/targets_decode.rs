@@ -4,16 +4,13 @@
 use candle_core::{Device, Tensor};
 use cobev_data::formats::dair::alpha_bevheight;
 use cobev_data::formats::kitti::{format_labels, parse_labels, Precision};
-use cobev_data::frames::{
-    image_extent, rigid, rot_y, rot_z, wrap_angle, CameraCalib, EgoBox, Vec3,
-};
+use cobev_data::frames::{image_extent, wrap_angle, CameraCalib, EgoBox, Vec3};
 use cobev_model::config::{BoxConvention, DetectorConfig};
 use cobev_model::head::centerpoint_head::{HeadOutput, TaskOutput};
 use cobev_model::head::decode::{
     circle_nms, decode, to_kitti, Box2d, DecodeSpec, Detection, KittiExport,
 };
 use cobev_model::head::targets::{build_targets, GtObject, TargetSpec, Targets};
-use nalgebra::Matrix3;
 
 /// The R50 reference grid: 0.8 m cells, 128 × 128, head voxel 0.2 m with out_size_factor 4.
 fn r50_like() -> DetectorConfig {
@@ -300,20 +297,6 @@ fn circle_nms_keeps_the_highest_scoring_of_near_duplicates() {
     assert!(circle_nms(&[], 1.0, 83).is_empty());
 }
 
-/// The synthetic DAIR-like camera of the geometry fixtures.
-fn dair_like() -> CameraCalib {
-    let r0 = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-    let r =
-        rot_z(2f64.to_radians()) * rot_y(12.5f64.to_radians()) * r0 * rot_z(0.8f64.to_radians());
-    CameraCalib {
-        k: Matrix3::new(
-            2181.246, 0.0, 958.213, 0.0, 2176.518, 542.871, 0.0, 0.0, 1.0,
-        ),
-        cam2ego: rigid(&r, &Vec3::new(0.35, -0.2, 6.5)),
-        image_size: (1920, 1080),
-    }
-}
-
 fn det(b: EgoBox, label: usize, score: f32) -> Detection {
     Detection {
         ego_box: b,
@@ -326,7 +309,7 @@ fn det(b: EgoBox, label: usize, score: f32) -> Detection {
 
 #[test]
 fn kitti_rows_follow_result2kitti() {
-    let calib = dair_like();
+    let calib = CameraCalib::dair_like();
     let names = DetectorConfig::default().head.class_names();
     let car = ego(30.0, -2.0, 0.8, 4.5, 1.9, 1.6, 0.4);
     let dets = [
@@ -389,7 +372,7 @@ fn kitti_rows_follow_result2kitti() {
 
 #[test]
 fn geometric_ry_is_consistent_with_the_camera_box() {
-    let calib = dair_like();
+    let calib = CameraCalib::dair_like();
     let names = DetectorConfig::default().head.class_names();
     let car = ego(30.0, -2.0, 0.8, 4.5, 1.9, 1.6, 0.4);
     let cfg = KittiExport {

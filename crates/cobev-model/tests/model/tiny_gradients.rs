@@ -6,25 +6,12 @@
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use cobev_data::augmentation::augment::{BdaParams, IdaParams};
-use cobev_data::frames::{rigid, rot_y, rot_z, CameraCalib, EgoBox, Vec3};
+use cobev_data::frames::{CameraCalib, EgoBox, Vec3};
 use cobev_model::batch::Batch;
 use cobev_model::config::DetectorConfig;
 use cobev_model::detector::Detector;
 use cobev_model::head::targets::GtObject;
 use cobev_model::lifting::lifting_geometry::LiftingCamera;
-use nalgebra::Matrix3;
-
-fn camera() -> CameraCalib {
-    let r0 = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-    let r = rot_z(2f64.to_radians()) * rot_y(12.5f64.to_radians()) * r0;
-    CameraCalib {
-        k: Matrix3::new(
-            2181.246, 0.0, 958.213, 0.0, 2176.518, 542.871, 0.0, 0.0, 1.0,
-        ),
-        cam2ego: rigid(&r, &Vec3::new(0.35, -0.2, 6.5)),
-        image_size: (1920, 1080),
-    }
-}
 
 fn obj(x: f64, y: f64, l: f64, w: f64, h: f64, label: usize) -> GtObject {
     GtObject {
@@ -50,7 +37,14 @@ fn one_step_reaches_every_trainable_parameter() {
     let [h, w] = cfg.frustum.final_dim;
     let ida = IdaParams::test_time((1920, 1080), [h as u32, w as u32], [0.0, 0.0]);
     let cams: Vec<LiftingCamera> = (0..2)
-        .map(|_| LiftingCamera::new(camera(), ida.matrix(), BdaParams::IDENTITY.matrix()).unwrap())
+        .map(|_| {
+            LiftingCamera::new(
+                CameraCalib::dair_like(),
+                ida.matrix(),
+                BdaParams::IDENTITY.matrix(),
+            )
+            .unwrap()
+        })
         .collect();
     let vecs: Vec<f32> = cams
         .iter()

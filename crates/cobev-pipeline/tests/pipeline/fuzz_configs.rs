@@ -2,14 +2,14 @@
 //! config with numeric tokens replaced by extreme values, keys dropped and bytes flipped.
 //! `DetectorConfig::from_json` and `TrainConfig::from_json` must return `Ok` or `Err` — never
 //! panic. A seeded generator (no extra dependency); `FUZZ_CASES` (default 400) or `FUZZ_SECONDS`
-//! sets how long each target runs (cobev-data's `fuzz_budget.rs`).
+//! sets how long each target runs (`cobev_testkit::fuzz`).
 
 use std::path::{Path, PathBuf};
 
 use cobev_model::config::DetectorConfig;
 use cobev_pipeline::config::TrainConfig;
 
-use crate::fuzz_budget::{Budget, Rng};
+use cobev_testkit::fuzz::{Budget, Rng};
 
 const NASTY: &[&str] = &[
     "1e-300",

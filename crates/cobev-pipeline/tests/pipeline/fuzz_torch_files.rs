@@ -4,16 +4,16 @@
 //! the tensor gathering and the config derivation see the damage. Every case must return `Ok`
 //! or `Err`, never panic. The pickle shapes candle's unpickler cannot survive (an overlong
 //! LONG1, nesting deep enough to overflow the stack, memo copies that multiply the tree) are
-//! also checked one by one. `FUZZ_CASES` / `FUZZ_SECONDS` as in cobev-data's `fuzz_budget.rs`.
+//! also checked one by one. `FUZZ_CASES` / `FUZZ_SECONDS` as in `cobev_testkit::fuzz`.
 
 use std::io::{Read, Write};
 use std::path::Path;
 
-use cobev_data::fixtures::fixture_path;
 use cobev_pipeline::import::reader::TorchFile;
 use cobev_pipeline::import::{import, ImportOptions};
+use cobev_testkit::fixtures::fixture_path;
 
-use crate::fuzz_budget::{Budget, Rng};
+use cobev_testkit::fuzz::{Budget, Rng};
 
 /// The entries of a zip archive, in order.
 fn unzip(bytes: &[u8]) -> Vec<(String, Vec<u8>)> {

@@ -11,15 +11,14 @@
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Tensor};
-use cobev_data::fixtures::fixture_path;
 use cobev_model::config::{BoxConvention, CfsVariant, DetectorConfig, FusionMethod, LiftingMode};
 use cobev_model::vocabulary::Convention;
 use cobev_pipeline::checkpoint;
 use cobev_pipeline::import::reader::TorchFile;
 use cobev_pipeline::import::{import, ImportOptions, ImportReport, Source};
+use cobev_testkit::fixtures::fixture_path;
 
-// The model crate's fixture helpers (loading, lookup, the parity tests' relative error).
-use crate::common::{f64s, get, load as reference, max_rel_diff as rel_diff};
+use cobev_testkit::fixtures::{f64s, get, load as reference, max_rel_diff as rel_diff};
 
 const TOL: f64 = 1e-4;
 

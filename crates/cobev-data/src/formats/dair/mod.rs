@@ -38,18 +38,8 @@ pub const DATA_INFO: &str = "data_info.json";
 mod tests {
     use super::*;
     use crate::frames::*;
-    use nalgebra::Matrix3;
-    use serde_json::Value;
 
-    fn camera() -> CameraCalib {
-        let r0 = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-        let r = rot_z(2f64.to_radians()) * rot_y(12.5f64.to_radians()) * r0;
-        CameraCalib {
-            k: Matrix3::new(2181.2, 0.0, 958.2, 0.0, 2176.5, 542.8, 0.0, 0.0, 1.0),
-            cam2ego: rigid(&r, &Vec3::new(0.3, -0.2, 6.5)),
-            image_size: (1920, 1080),
-        }
-    }
+    use serde_json::Value;
 
     #[test]
     fn numbers_as_strings_are_parsed() {
@@ -153,7 +143,7 @@ mod tests {
 
     #[test]
     fn kitti_conversion_matches_the_reference_formulas() {
-        let c = camera();
+        let c = CameraCalib::dair_like();
         let ego2cam = c.ego2cam();
         let obj = DairObject::from_ego_box(
             "Van",

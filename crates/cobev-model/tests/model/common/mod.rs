@@ -1,55 +1,10 @@
-//! Loading the reference fixtures (`tests/fixtures/reference`, see its README) for the parity tests.
+//! The reference fixtures of the parity tests (`cobev_testkit::fixtures`), and the frustum and
+//! grid of a reference case.
 #![allow(dead_code)]
 
-use std::collections::HashMap;
-use std::path::PathBuf;
-
-use candle_core::{DType, Device, Tensor};
-use cobev_data::fixtures::fixture_path;
-
-pub fn fixture(rel: &str) -> PathBuf {
-    fixture_path(format!("reference/{rel}"))
-}
-
-pub fn load(rel: &str) -> HashMap<String, Tensor> {
-    let p = fixture(rel);
-    candle_core::safetensors::load(&p, &Device::Cpu)
-        .unwrap_or_else(|e| panic!("reading {}: {e}", p.display()))
-}
-
-pub fn meta(rel: &str) -> serde_json::Value {
-    let p = fixture(rel);
-    let text = std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-    serde_json::from_str(&text).unwrap()
-}
-
-pub fn get<'a>(m: &'a HashMap<String, Tensor>, k: &str) -> &'a Tensor {
-    m.get(k)
-        .unwrap_or_else(|| panic!("fixture tensor {k} missing"))
-}
-
-/// Any numeric tensor as a flat f64 vector.
-pub fn f64s(t: &Tensor) -> Vec<f64> {
-    t.to_dtype(DType::F64)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap()
-}
-
-pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
-    cobev_ops::gradcheck::max_abs_diff(a, b).unwrap()
-}
-
-/// max |a − b| / max(|b|_∞, tiny): the error relative to the reference's largest magnitude.
-pub fn max_rel_diff(a: &Tensor, b: &Tensor) -> f64 {
-    let scale = f64s(b)
-        .iter()
-        .fold(0.0f64, |m, v| m.max(v.abs()))
-        .max(1e-30);
-    max_abs_diff(a, b) / scale
-}
+pub use cobev_testkit::fixtures::{
+    f64s, get, load, max_abs_diff, max_rel_diff, meta, reference as fixture,
+};
 
 pub fn arr3(v: &serde_json::Value) -> [f64; 3] {
     let a: Vec<f64> = serde_json::from_value(v.clone()).unwrap();

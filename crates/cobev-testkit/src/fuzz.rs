@@ -1,6 +1,6 @@
-//! How long a fuzz target runs, shared by `fuzz_parsers.rs` and cobev-pipeline's
-//! `fuzz_configs.rs` and `fuzz_torch_files.rs` (included there by path), and the seeded
-//! generator those two draw their mutations from. `FUZZ_CASES=N` runs N cases per target;
+//! How long a fuzz target runs (cobev-data's `fuzz_parsers.rs`, cobev-pipeline's
+//! `fuzz_configs.rs` and `fuzz_torch_files.rs`), and the seeded generator the last two draw their
+//! mutations from. `FUZZ_CASES=N` runs N cases per target;
 //! `FUZZ_SECONDS=S` runs each target for S seconds of wall time instead (the long campaigns
 //! recorded in docs/testing.md). Each target prints one line: its name, cases and seconds.
 
@@ -28,13 +28,11 @@ impl Budget {
     }
 
     /// Whether the time-bounded mode is on.
-    #[allow(dead_code)] // only fuzz_parsers.rs asks
     pub fn timed(&self) -> bool {
         self.deadline.is_some()
     }
 
     /// The number of cases for a runner that needs it up front (proptest's).
-    #[allow(dead_code)]
     pub fn cases(&self) -> u64 {
         self.cases
     }
@@ -61,10 +59,9 @@ impl Budget {
 }
 
 /// splitmix64: the mutation generator of the pipeline's fuzz targets.
-#[allow(dead_code)] // fuzz_parsers.rs draws through proptest
 pub struct Rng(pub u64);
 
-#[allow(dead_code, clippy::should_implement_trait)]
+#[allow(clippy::should_implement_trait)]
 impl Rng {
     pub fn next(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
