@@ -13,8 +13,33 @@ mod cmd;
     about = "CoBEV roadside monocular 3D detection toolkit"
 )]
 struct Cli {
+    /// Colour in the log lines on stderr: `auto` colours only a terminal, and not when the
+    /// NO_COLOR environment variable is set (https://no-color.org).
+    #[arg(long, global = true, value_enum, default_value_t = Color::Auto)]
+    color: Color,
     #[command(subcommand)]
     command: Command,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum Color {
+    Auto,
+    Always,
+    Never,
+}
+
+impl Color {
+    fn ansi(self) -> bool {
+        use std::io::IsTerminal;
+        match self {
+            Color::Always => true,
+            Color::Never => false,
+            Color::Auto => {
+                std::io::stderr().is_terminal()
+                    && std::env::var_os("NO_COLOR").is_none_or(|v| v.is_empty())
+            }
+        }
+    }
 }
 
 #[derive(Subcommand)]
@@ -29,10 +54,13 @@ enum Command {
     Classes(cmd::classes::Args),
     /// The main job: synthetic set, a few minutes of training, evaluation, overlays, analyses.
     Demo(cmd::demo::Args),
+    /// Check a compute device (--device cuda) against the CPU kernels: every op, a training
+    /// step of each config, timings.
     DeviceCheck(cmd::device_check::Args),
     /// Write a deployment bundle (folded BatchNorm, f32/f16 weights, fixed-camera tables).
     Export(cmd::export::Args),
-    /// Evaluate KITTI-format prediction folders with a benchmark's protocol.
+    /// Evaluate with a benchmark's protocol: KITTI-format prediction folders, or a checkpoint
+    /// on a split of its config (--checkpoint, --split homologous|heterologous).
     Eval(cmd::eval::Args),
     /// Read official PyTorch weights (Lightning .ckpt, torchvision .pth) into a checkpoint.
     Import(cmd::import::Args),
@@ -55,14 +83,16 @@ enum Command {
 fn main() -> anyhow::Result<()> {
     cobev_pipeline::setup::configure_allocator();
     cobev_pipeline::setup::configure_candle_threads();
+    let cli = Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
         )
         .with_writer(std::io::stderr)
+        .with_ansi(cli.color.ansi())
         .init();
-    match Cli::parse().command {
+    match cli.command {
         Command::Analyze(a) => cmd::analyze::run(a),
         Command::Bench(a) => cmd::bench::run(a),
         Command::Ceiling(a) => cmd::ceiling::run(a),

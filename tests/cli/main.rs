@@ -9,6 +9,7 @@ mod demo_checkpoint;
 mod device_cli;
 mod distill_cli;
 mod eval_cli;
+mod hostile_cli;
 mod import_cli;
 mod outputs_cli;
 mod pipeline_cli;

@@ -259,6 +259,31 @@ fn train_kill_resume_eval_perturb_export_infer() {
     ]);
     let w = json(&ev2.join("eval.json"))["warnings"].to_string();
     assert!(w.contains("range 0–30 m"), "{w}");
+    // BatchNorm statistics re-estimated on one batch: the command reads back what it wrote
+    // (issue 24: a diverged size of 79 km was written, then refused by the reader). More
+    // batches than the training split holds (2 of 2 frames) is an error, not a silent cap.
+    let ev3 = t.root.join("eval-recal");
+    let recal = |n: &str| {
+        let mut a = vec![
+            "eval",
+            "--checkpoint",
+            s(&ck),
+            "--config",
+            c,
+            "--split",
+            "val",
+        ];
+        a.extend_from_slice(&["--out", s(&ev3), "--recalibrate-bn", n, "--force"]);
+        a.iter().map(|x| x.to_string()).collect::<Vec<String>>()
+    };
+    let args = recal("1");
+    ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let args = recal("18446744073709551615");
+    let err = fails(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(
+        err.contains("--recalibrate-bn 18446744073709551615") && err.contains("allowed 1..=2"),
+        "{err}"
+    );
 
     // Robustness sweep: clean and roll rows.
     let pt = t.root.join("perturb");

@@ -1,5 +1,5 @@
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::Context;
 use cobev_data::dataset::Source;
@@ -8,7 +8,7 @@ use cobev_eval::binned::{ApSelect, BinSpec};
 use cobev_pipeline::analysis::{analyze_run, camera_heights, write_analysis};
 use cobev_pipeline::config::TrainConfig;
 use cobev_pipeline::run::{eval_checkpoint, train_config};
-use cobev_pipeline::setup::TrainRun;
+use cobev_pipeline::setup::{deadline_in, TrainRun};
 use cobev_pipeline::split_evaluation::EvalRun;
 use cobev_synth::{generate, SynthConfig, SynthSummary};
 
@@ -150,7 +150,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .unwrap_or(if init.is_some() { 0.0 } else { 4.0 });
     let train_dir = a.out.join("train");
     let mut trained = None;
-    let ckpt = if minutes > 0.0 {
+    // 0 evaluates the starting checkpoint as it is.
+    let deadline = (minutes != 0.0)
+        .then(|| deadline_in(minutes, "--train-minutes"))
+        .transpose()?;
+    let ckpt = if let Some(deadline) = deadline {
         match &init {
             Some(p) => println!("fine-tuning {} for {minutes} min", p.display()),
             None => println!("training from scratch for {minutes} min (no bundled checkpoint)"),
@@ -167,7 +171,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 progress: true,
                 max_steps: None,
                 init_from: init,
-                deadline: Some(Instant::now() + Duration::from_secs_f64(minutes * 60.0)),
+                deadline: Some(deadline),
                 allow_config_change: false,
             },
         )?;

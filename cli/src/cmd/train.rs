@@ -3,7 +3,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use cobev_pipeline::config::TrainConfig;
 use cobev_pipeline::run::train_config;
-use cobev_pipeline::setup::TrainRun;
+use cobev_pipeline::setup::{deadline_in, TrainRun};
 
 /// Train the detector of a config (AdamW, the reference LR schedule, gradient clipping,
 /// ida/bda/camera-perturbation augmentation, periodic validation, atomic checkpoints).
@@ -52,13 +52,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .check_classes(&train_set.options().classes.names)
         .map_err(|e| e.within("model").in_file(&a.config))?;
     drop(train_set);
-    let deadline = match a.minutes {
-        Some(m) if m.is_finite() && m > 0.0 => {
-            Some(std::time::Instant::now() + std::time::Duration::from_secs_f64(m * 60.0))
-        }
-        Some(m) => anyhow::bail!("--minutes {m}: expected a positive number"),
-        None => None,
-    };
+    let deadline = a.minutes.map(|m| deadline_in(m, "--minutes")).transpose()?;
     let run = TrainRun {
         out_dir: a.out.clone(),
         resume: a.resume,

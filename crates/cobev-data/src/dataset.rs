@@ -336,12 +336,25 @@ pub struct DatasetSpec {
     pub depth_points: DepthSource,
 }
 
+/// Checks a spec's `classes`: at least one, each once (a class listed twice would own two
+/// heatmap channels of which only the first is ever a target). The message names the entry.
+pub fn check_class_list(names: &[String]) -> std::result::Result<(), String> {
+    if names.is_empty() {
+        return Err("empty: list at least one class".into());
+    }
+    for (i, n) in names.iter().enumerate() {
+        if let Some(first) = names[..i].iter().position(|m| m == n) {
+            return Err(format!("lists `{n}` twice (entries {first} and {i})"));
+        }
+    }
+    Ok(())
+}
+
 impl DatasetSpec {
     /// Reads a spec from a JSON file; unknown keys and bad values are errors naming the file.
     pub fn from_json_file(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        serde_json::from_str(&crate::error::read_text(path)?)
-            .map_err(|e| DataError::parse(path, e.line(), format!("invalid dataset spec: {e}")))
+        crate::error::parse_json_object(&crate::error::read_text(path)?, path)
     }
 
     /// A spec with defaults for everything but format, root and split.
@@ -369,7 +382,11 @@ impl DatasetSpec {
         };
         let map = ClassMap::load(self.class_map.as_deref().unwrap_or(default_map))?;
         let classes = match (&self.classes, self.format) {
-            (Some(names), _) => ClassList::new(map, names.clone()),
+            (Some(names), _) => {
+                check_class_list(names)
+                    .map_err(|e| DataError::invalid(&self.root, format!("`classes`: {e}")))?;
+                ClassList::new(map, names.clone())
+            }
             (None, DatasetFormat::Kitti) => ClassList::from_map(map),
             (None, _) => ClassList::training(map),
         };

@@ -106,15 +106,56 @@ impl ReadLimits {
     }
 }
 
-/// Reads at most `cap` bytes of a file; a larger file (by its metadata, or by what a device or
-/// pipe actually delivers) is an error naming the file, the size and the cap.
+/// Checks, before anything opens it, that `path` is a regular file (symlinks followed; a loop
+/// is an error). Every input is read through this: opening a FIFO blocks until some writer
+/// comes, and a device such as `/dev/zero` never ends, so a folder, FIFO, socket or device in
+/// place of an input file is refused with an error that names it.
+pub fn check_regular_file(path: impl AsRef<Path>) -> Result<std::fs::Metadata> {
+    let path = path.as_ref();
+    let meta = std::fs::metadata(path).map_err(|e| DataError::io(path, e))?;
+    if meta.is_file() {
+        return Ok(meta);
+    }
+    let kind = if meta.is_dir() {
+        "a folder"
+    } else {
+        special_file_kind(&meta.file_type())
+    };
+    Err(DataError::invalid(
+        path,
+        format!("is {kind}, expected a regular file"),
+    ))
+}
+
+#[cfg(unix)]
+fn special_file_kind(t: &std::fs::FileType) -> &'static str {
+    use std::os::unix::fs::FileTypeExt;
+    if t.is_fifo() {
+        "a FIFO (named pipe)"
+    } else if t.is_socket() {
+        "a socket"
+    } else if t.is_char_device() {
+        "a character device"
+    } else if t.is_block_device() {
+        "a block device"
+    } else {
+        "not a regular file"
+    }
+}
+
+#[cfg(not(unix))]
+fn special_file_kind(_: &std::fs::FileType) -> &'static str {
+    "not a regular file"
+}
+
+/// Reads at most `cap` bytes of a regular file ([`check_regular_file`]); a larger file (by its
+/// metadata, or by what it delivers if it grows meanwhile) is an error naming the file, the size
+/// and the cap.
 pub fn read_capped(path: impl AsRef<Path>, cap: u64) -> Result<Vec<u8>> {
     let path = path.as_ref();
+    check_regular_file(path)?;
     let file = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
     let meta = file.metadata().map_err(|e| DataError::io(path, e))?;
-    if meta.is_dir() {
-        return Err(DataError::invalid(path, "is a folder, expected a file"));
-    }
     let too_big = |size: String| {
         DataError::invalid(
             path,
@@ -159,6 +200,29 @@ pub fn read_text(path: impl AsRef<Path>) -> Result<String> {
             ),
         )
     })
+}
+
+/// Parses a JSON config file's text as `T`. The text must be one JSON object: serde reads a
+/// struct from an array too, so `[]` would otherwise pass as a config of all defaults. Syntax
+/// and type errors name the file and the line.
+pub fn parse_json_object<T: serde::de::DeserializeOwned>(text: &str, path: &Path) -> Result<T> {
+    let syntax = |e: serde_json::Error| DataError::parse(path, e.line(), e.to_string());
+    let value: serde_json::Value = serde_json::from_str(text).map_err(syntax)?;
+    if !value.is_object() {
+        let found = match value {
+            serde_json::Value::Null => "null",
+            serde_json::Value::Bool(_) => "a boolean",
+            serde_json::Value::Number(_) => "a number",
+            serde_json::Value::String(_) => "a string",
+            serde_json::Value::Array(_) => "an array",
+            serde_json::Value::Object(_) => unreachable!(),
+        };
+        return Err(DataError::invalid(
+            path,
+            format!("expected a JSON object {{…}}, found {found}"),
+        ));
+    }
+    serde_json::from_str(text).map_err(syntax)
 }
 
 /// Writes a file atomically: the content goes to a sibling temporary file that is renamed over

@@ -2,7 +2,7 @@
 //! enforces, in one place. Each check returns the message of the violation (field, value,
 //! allowed range); the reader wraps it in a [`crate::DataError`] naming the file and line.
 
-use nalgebra::Matrix3;
+use nalgebra::{Matrix3, Vector3};
 
 /// A value as a message shows it: plain decimals for ordinary magnitudes, an exponent for tiny
 /// or huge ones (`1e-300`, not 300 zeros).
@@ -43,6 +43,73 @@ pub const MAX_ABS_LOCATION_M: f64 = 1e4;
 pub const MAX_ABS_ANGLE_RAD: f64 = 100.0;
 /// 2D box coordinates (pixels): |v| ≤ 1e6.
 pub const MAX_ABS_PIXEL: f64 = 1e6;
+/// Largest |RᵀR − I| entry accepted for a rotation read from a file (files of 4–6 decimals
+/// round to about 1e-4).
+pub const ROTATION_TOLERANCE: f64 = 1e-3;
+/// Camera height above a ground plane (metres): above it, and at most 1 km (roadside poles
+/// stand 2–30 m high; a denorm with a 1e-8 normal would put the camera at 5e8 m).
+pub const MAX_CAMERA_HEIGHT_M: f64 = 1000.0;
+/// Largest angle between a ground plane's up direction and the camera's up (−y), degrees: a
+/// roadside camera looks at the road from above, pitched and rolled well below 90° (a vertical
+/// "ground" is no calibration).
+pub const MAX_GROUND_TILT_DEG: f64 = 80.0;
+
+/// Checks a rotation matrix read from a file: finite, orthonormal within
+/// [`ROTATION_TOLERANCE`], determinant +1 (a reflection or a scaled matrix is no rotation).
+pub fn check_rotation(r: &Matrix3<f64>) -> Result<(), String> {
+    if let Some(v) = r.iter().find(|v| !v.is_finite()) {
+        return Err(format!("holds {}, must be finite", num(*v)));
+    }
+    let ortho = (r.transpose() * r - Matrix3::identity()).abs().max();
+    let det = r.determinant();
+    if ortho > ROTATION_TOLERANCE || det <= 0.0 {
+        return Err(format!(
+            "not a rotation (|RᵀR − I| = {ortho:.2e}, det = {det:.6}; allowed |RᵀR − I| ≤ \
+             {ROTATION_TOLERANCE:e} and det > 0)"
+        ));
+    }
+    Ok(())
+}
+
+/// Checks a rigid transform `[R | t]` read from a file: R per [`check_rotation`], every
+/// |t_i| ≤ [`MAX_ABS_LOCATION_M`].
+pub fn check_rigid(r: &Matrix3<f64>, t: &Vector3<f64>) -> Result<(), String> {
+    check_rotation(r)?;
+    if let Some(v) = t
+        .iter()
+        .find(|v| !(-MAX_ABS_LOCATION_M..=MAX_ABS_LOCATION_M).contains(*v))
+    {
+        return Err(format!(
+            "translation {} m, allowed −{MAX_ABS_LOCATION_M}..={MAX_ABS_LOCATION_M} m",
+            num(*v)
+        ));
+    }
+    Ok(())
+}
+
+/// Checks a ground plane `n·x + d = 0` in camera coordinates (d > 0, the camera above it): the
+/// camera height `d / |n|` in (0, [`MAX_CAMERA_HEIGHT_M`]] and the plane's up direction within
+/// [`MAX_GROUND_TILT_DEG`] of the camera's up.
+pub fn check_ground(normal: &Vector3<f64>, d: f64) -> Result<(), String> {
+    let height = d / normal.norm();
+    if !(height > 0.0 && height <= MAX_CAMERA_HEIGHT_M) {
+        return Err(format!(
+            "puts the camera {} m above the ground, allowed 0..={MAX_CAMERA_HEIGHT_M} m",
+            num(height)
+        ));
+    }
+    let tilt = (-normal.y / normal.norm())
+        .clamp(-1.0, 1.0)
+        .acos()
+        .to_degrees();
+    if tilt > MAX_GROUND_TILT_DEG {
+        return Err(format!(
+            "is tilted {tilt:.1}° from the camera's horizontal, allowed up to \
+             {MAX_GROUND_TILT_DEG}° (a roadside camera looks down at the ground)"
+        ));
+    }
+    Ok(())
+}
 
 /// Checks a 3×3 intrinsic matrix: finite, fx, fy in [`FOCAL_RANGE_PX`] (after dividing by
 /// K[2][2], which must be > 0), bottom row (0, 0, K[2][2]), bounded skew and principal point

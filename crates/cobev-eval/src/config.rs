@@ -435,12 +435,7 @@ impl EvalConfig {
     pub fn from_json_file(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
         let text = cobev_data::error::read_text(path)?;
-        let cfg: EvalConfig = serde_json::from_str(&text).map_err(|e| {
-            EvalError::Data(cobev_data::DataError::invalid(
-                path,
-                format!("not an evaluation config: {e}"),
-            ))
-        })?;
+        let cfg: EvalConfig = cobev_data::error::parse_json_object(&text, path)?;
         cfg.validate()
             .map_err(|e| EvalError::Data(cobev_data::DataError::invalid(path, e.to_string())))?;
         Ok(cfg)

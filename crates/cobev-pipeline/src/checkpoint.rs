@@ -397,6 +397,7 @@ pub fn check_config_ignoring(
 
 /// Loads a safetensors file as named tensors, naming the file in errors.
 pub fn load_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
+    cobev_data::error::check_regular_file(path)?;
     candle_core::safetensors::load(path, &Device::Cpu)
         .map_err(|e| PipelineError::checkpoint(path, format!("cannot read: {e}")))
 }

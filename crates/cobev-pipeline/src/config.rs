@@ -125,8 +125,7 @@ impl TrainConfig {
     pub fn from_json(text: &str, path: &Path) -> Result<Self> {
         let raw: serde_json::Value = serde_json::from_str(text)
             .map_err(|e| DataError::parse(path, e.line(), e.to_string()))?;
-        let file: TrainConfigFile = serde_json::from_str(text)
-            .map_err(|e| DataError::parse(path, e.line(), e.to_string()))?;
+        let file: TrainConfigFile = cobev_data::error::parse_json_object(text, path)?;
         let base = path
             .parent()
             .filter(|p| !p.as_os_str().is_empty())
@@ -172,6 +171,12 @@ impl TrainConfig {
         resolve_spec(&base, &mut data.train);
         if let Some(v) = &mut data.val {
             resolve_spec(&base, v);
+        }
+        for (split, spec) in [("train", Some(&data.train)), ("val", data.val.as_ref())] {
+            if let Some(names) = spec.and_then(|s| s.classes.as_ref()) {
+                cobev_data::dataset::check_class_list(names)
+                    .map_err(|e| invalid(path, format!("`data.{split}.classes`: {e}")))?;
+            }
         }
         if data.val_limit == Some(0) {
             return Err(invalid(

@@ -114,6 +114,13 @@ pub fn recalibrate_bn(
     use crate::train::BatchLoader;
     let ds = Arc::new(cfg.data.train.open()?);
     let b = cfg.train.batch_size.min(ds.len()).max(1);
+    let available = ds.len().div_ceil(b);
+    if batches > available {
+        return Err(PipelineError::invalid(format!(
+            "--recalibrate-bn {batches}: the training split holds {available} batch(es) of {b} \
+             frames; allowed 1..={available}"
+        )));
+    }
     let loader = SampleLoader::new(Arc::clone(&ds), cfg.augmentation, cfg.model.clone());
     let order = crate::loader::epoch_order(ds.len(), seed ^ 0xB4, 0, true);
     let eseed = crate::loader::epoch_seed(seed ^ 0xB4, 0);

@@ -286,6 +286,28 @@ pub struct TrainRun {
     pub allow_config_change: bool,
 }
 
+/// The longest wall-clock budget a run takes, in minutes (one year).
+pub const MAX_BUDGET_MINUTES: f64 = 525_600.0;
+
+/// The deadline of a wall-clock budget of `minutes` from now ([`TrainRun::deadline`]); `flag`
+/// names the option in the error. The budget must lie in (0, [`MAX_BUDGET_MINUTES`]]: a
+/// larger one would overflow the clock.
+pub fn deadline_in(minutes: f64, flag: &str) -> Result<std::time::Instant> {
+    let out_of_range = || {
+        PipelineError::invalid(format!(
+            "{flag} {}: expected a number of minutes in (0, {MAX_BUDGET_MINUTES}] (at most a \
+             year)",
+            cobev_data::policy::num(minutes)
+        ))
+    };
+    if !(minutes > 0.0 && minutes <= MAX_BUDGET_MINUTES) {
+        return Err(out_of_range());
+    }
+    std::time::Instant::now()
+        .checked_add(std::time::Duration::from_secs_f64(minutes * 60.0))
+        .ok_or_else(out_of_range)
+}
+
 /// Training samples whose camera vectors set a frozen camera normalisation.
 const CAMERA_NORM_SAMPLES: usize = 256;
 
@@ -452,5 +474,32 @@ impl TrainingSetup {
             loader.set_camera_norm_stats(varmap, CAMERA_NORM_SAMPLES, seed0)?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_budget_beyond_a_year_or_not_positive_is_an_error_not_a_panic() {
+        // `Duration::from_secs_f64(1e300 * 60)` panics; the budget is checked first.
+        for m in [
+            1e300,
+            f64::INFINITY,
+            f64::NAN,
+            0.0,
+            -5.0,
+            MAX_BUDGET_MINUTES * 1.01,
+        ] {
+            let e = deadline_in(m, "--minutes").unwrap_err().to_string();
+            assert!(e.contains("--minutes") && e.contains("525600"), "{e}");
+        }
+        let e = deadline_in(1e300, "--minutes").unwrap_err().to_string();
+        assert!(e.contains("1e300"), "the value is written short: {e}");
+        let d = deadline_in(30.0, "--minutes").unwrap();
+        let left = d - std::time::Instant::now();
+        assert!(left <= std::time::Duration::from_secs(1800) && left.as_secs() >= 1790);
+        deadline_in(MAX_BUDGET_MINUTES, "--minutes").unwrap();
     }
 }

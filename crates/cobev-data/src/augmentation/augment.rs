@@ -11,7 +11,6 @@
 use crate::augmentation::params::{check_prob, check_range, check_value, uniform, ParamError};
 use crate::augmentation::perturb::PerturbConfig;
 use crate::augmentation::warp::{self, MAX_OUTPUT_SIDE};
-use crate::error::DataError;
 use crate::frames::{rigid, rot_z, transform_point, wrap_angle, EgoBox, Mat4, Vec3};
 use image::RgbImage;
 use nalgebra::{Matrix3, Vector2};
@@ -527,8 +526,7 @@ impl AugmentConfig {
     /// line).
     pub fn from_json(text: &str, path: impl AsRef<Path>) -> crate::Result<Self> {
         let path = path.as_ref();
-        let cfg: AugmentConfig = serde_json::from_str(text)
-            .map_err(|e| DataError::parse(path, e.line(), e.to_string()))?;
+        let cfg: AugmentConfig = crate::error::parse_json_object(text, path)?;
         cfg.validate().map_err(|e| e.in_file(path))?;
         Ok(cfg)
     }

@@ -7,9 +7,10 @@ use std::path::Path;
 
 use image::{ImageFormat, ImageReader, RgbImage};
 
-use crate::error::{read_bytes, write_atomic, DataError, Result};
+use crate::error::{check_regular_file, read_bytes, write_atomic, DataError, Result};
 
 fn reader(path: &Path) -> Result<ImageReader<std::io::BufReader<std::fs::File>>> {
+    check_regular_file(path)?;
     ImageReader::open(path)
         .map_err(|e| DataError::io(path, e))?
         .with_guessed_format()

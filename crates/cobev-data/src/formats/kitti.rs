@@ -248,6 +248,7 @@ fn mat3x4(v: &[f64]) -> Matrix3x4<f64> {
 /// Parses calibration text. `path` is only used in error messages.
 pub fn parse_calib(text: &str, path: &Path) -> Result<KittiCalib> {
     let mut c = KittiCalib::default();
+    let mut seen: Vec<(String, usize)> = Vec::new();
     for (i, raw) in text.lines().enumerate() {
         let line = i + 1;
         let raw = raw.trim();
@@ -258,6 +259,15 @@ pub fn parse_calib(text: &str, path: &Path) -> Result<KittiCalib> {
             DataError::parse(path, line, format!("expected `key: values`, found `{raw}`"))
         })?;
         let key = key.trim();
+        // Two values for one key: which one a tool takes is arbitrary.
+        if let Some((_, first)) = seen.iter().find(|(k, _)| k == key) {
+            return Err(DataError::parse(
+                path,
+                line,
+                format!("`{key}` is given twice (first on line {first})"),
+            ));
+        }
+        seen.push((key.to_string(), line));
         let vals = rest
             .split_whitespace()
             .enumerate()
@@ -288,11 +298,20 @@ pub fn parse_calib(text: &str, path: &Path) -> Result<KittiCalib> {
             }
             "R0_rect" | "R_rect" => {
                 need(9)?;
-                c.r0_rect = Some(Matrix3::from_row_slice(&vals));
+                let r = Matrix3::from_row_slice(&vals);
+                crate::policy::check_rotation(&r)
+                    .map_err(|e| DataError::parse(path, line, format!("`{key}`: {e}")))?;
+                c.r0_rect = Some(r);
             }
             "Tr_velo_to_cam" => {
                 need(12)?;
-                c.tr_velo_to_cam = Some(mat3x4(&vals));
+                let m = mat3x4(&vals);
+                crate::policy::check_rigid(
+                    &m.fixed_view::<3, 3>(0, 0).into_owned(),
+                    &m.column(3).into_owned(),
+                )
+                .map_err(|e| DataError::parse(path, line, format!("`Tr_velo_to_cam`: {e}")))?;
+                c.tr_velo_to_cam = Some(m);
             }
             "Tr_imu_to_velo" => {
                 need(12)?;

@@ -83,6 +83,8 @@ pub fn parse_denorm(text: &str, path: &Path) -> Result<GroundPlane> {
             d: -g.d,
         };
     }
+    crate::policy::check_ground(&g.normal, g.d)
+        .map_err(|e| DataError::parse(path, line_no, format!("the ground plane {e}")))?;
     Ok(g)
 }
 

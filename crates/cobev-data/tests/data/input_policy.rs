@@ -198,16 +198,28 @@ fn files_over_the_cap_are_errors_not_allocations() {
     has(read_capped(&q, 9), &["q.txt", "10 bytes", "9-byte cap"]);
 }
 
+/// A device is refused before a byte is read (it would be read up to the cap, or forever
+/// by a reader without one); a regular file over the cap is refused by its size.
 #[cfg(unix)]
 #[test]
-fn dev_zero_is_read_only_up_to_the_cap() {
+fn dev_zero_is_refused_and_big_files_stop_at_the_cap() {
     let p = Path::new("/dev/zero");
-    if !p.exists() {
-        return;
+    if p.exists() {
+        has(read_capped(p, 1 << 20), &["/dev/zero", "character device"]);
+        has(read_text(p), &["/dev/zero", "character device"]);
+        has(
+            kitti::read_labels(p),
+            &["/dev/zero", "expected a regular file"],
+        );
     }
-    has(read_capped(p, 1 << 20), &["/dev/zero", "more than 1048576"]);
-    has(read_text(p), &["/dev/zero", "more than 67108864"]);
-    has(kitti::read_labels(p), &["/dev/zero", "cap"]);
+    let dir = tempfile::tempdir().unwrap();
+    let big = dir.path().join("big.txt");
+    write(&big, vec![b'0'; (1 << 20) + 1]);
+    has(
+        read_capped(&big, 1 << 20),
+        &["big.txt", "over the 1048576-byte cap"],
+    );
+    assert_eq!(read_capped(&big, 2 << 20).unwrap().len(), (1 << 20) + 1);
 }
 
 // --- unique ids ------------------------------------------------------------------------------

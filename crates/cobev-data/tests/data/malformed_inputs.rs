@@ -251,3 +251,152 @@ fn bad_dair_files() {
     );
     has(dair::read_extrinsic(&e), &["e.json", "rotation", "3×3"]);
 }
+
+/// Runs `f` on another thread and fails the test if it has not returned within 20 s: a reader
+/// that opens a FIFO blocks until some writer comes, which would otherwise hang the suite.
+fn within_20s<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> T {
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(f());
+    });
+    rx.recv_timeout(std::time::Duration::from_secs(20))
+        .expect("the reader hung (it opened a special file)")
+}
+
+#[cfg(unix)]
+fn mkfifo(p: &Path) {
+    let ok = std::process::Command::new("mkfifo")
+        .arg(p)
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false);
+    assert!(ok, "mkfifo {} failed", p.display());
+}
+
+#[cfg(unix)]
+#[test]
+fn special_files_in_place_of_inputs_are_refused_without_opening_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let fifo = dir.path().join("calib.txt");
+    mkfifo(&fifo);
+    let loop_a = dir.path().join("loop_a");
+    std::os::unix::fs::symlink(dir.path().join("loop_b"), &loop_a).unwrap();
+    std::os::unix::fs::symlink(&loop_a, dir.path().join("loop_b")).unwrap();
+    let folder = dir.path().join("folder.png");
+    std::fs::create_dir(&folder).unwrap();
+    let cases: Vec<(std::path::PathBuf, &str)> = vec![
+        (fifo.clone(), "FIFO"),
+        ("/dev/zero".into(), "character device"),
+        (folder.clone(), "folder"),
+        (loop_a.clone(), "loop_a"),
+    ];
+    for (p, why) in cases {
+        let q = p.clone();
+        let text = within_20s(move || cobev_data::error::read_text(&q).map(|_| ()));
+        has(text, &[&p.display().to_string(), why]);
+        let q = p.clone();
+        let img = within_20s(move || image_io::read_rgb(&q).map(|_| ()));
+        has(img, &[&p.display().to_string()]);
+        let q = p.clone();
+        let size = within_20s(move || image_io::image_size(&q).map(|_| ()));
+        has(size, &[&p.display().to_string()]);
+        let q = p.clone();
+        let calib = within_20s(move || kitti::read_calib(&q).map(|_| ()));
+        has(calib, &[&p.display().to_string()]);
+    }
+}
+
+/// Calibrations that are not cameras (issue 24's campaign): each an error naming the file,
+/// the line or field and the rule.
+#[test]
+fn calibrations_that_are_not_cameras() {
+    let dir = tempfile::tempdir().unwrap();
+    let p2 = "P2: 2181.246 0 958.213 0 0 2176.518 542.871 0 0 0 1 0\n";
+    let tr = |r: [f64; 9], t: [f64; 3]| {
+        format!(
+            "Tr_velo_to_cam: {} {} {} {} {} {} {} {} {} {} {} {}\n",
+            r[0], r[1], r[2], t[0], r[3], r[4], r[5], t[1], r[6], r[7], r[8], t[2]
+        )
+    };
+    let axes = [0.0, -1.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0];
+    let scaled = axes.map(|v| v * 3.0);
+    let mut mirrored = axes;
+    mirrored[0..3].copy_from_slice(&[0.0, 1.0, 0.0]);
+    let cases = [
+        (
+            format!("{p2}{}", tr(scaled, [0.0, 6.5, 0.0])),
+            "not a rotation",
+        ),
+        (format!("{p2}{}", tr(mirrored, [0.0, 6.5, 0.0])), "det = -1"),
+        (
+            format!("{p2}{}", tr(axes, [0.0, 1e300, 0.0])),
+            "translation 1e300",
+        ),
+        (format!("{p2}R0_rect: 0 0 0 0 0 0 0 0 0\n"), "R0_rect"),
+        (
+            format!("{p2}R0_rect: 2 0 0 0 2 0 0 0 2\n"),
+            "not a rotation",
+        ),
+        (
+            format!("{p2}P2: 2000 0 960 0 0 2000 540 0 0 0 1 0\n"),
+            "given twice",
+        ),
+    ];
+    for (i, (text, needle)) in cases.iter().enumerate() {
+        let p = dir.path().join(format!("calib{i}.txt"));
+        write(&p, text);
+        has(kitti::read_calib(&p), &[&format!("calib{i}.txt:"), needle]);
+    }
+    // A DAIR extrinsic 1e300 m away.
+    let e = dir.path().join("virtuallidar_to_camera/000000.json");
+    write(
+        &e,
+        r#"{"rotation": [[0, -1, 0], [0, 0, -1], [1, 0, 0]], "translation": [[0], [6.5], [1e300]]}"#,
+    );
+    has(
+        dair::read_extrinsic(&e),
+        &["000000.json", "translation", "1e300"],
+    );
+    // Rope3D ground planes: vertical, a 1e-8 normal (camera 5e8 m up), a 1e300 offset; the real
+    // frame's plane passes.
+    for (i, (text, needle)) in [
+        ("0.0 0.0 -1.0 7.0", "tilted 90.0°"),
+        ("-1e-10 -1e-8 -2e-9 5.0", "above the ground"),
+        ("-0.0109 -0.9771 -0.2124 1e300", "above the ground"),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let p = dir.path().join(format!("denorm{i}.txt"));
+        write(&p, text);
+        has(
+            rope3d::read_denorm(&p),
+            &[&format!("denorm{i}.txt:1"), needle],
+        );
+    }
+    let p = dir.path().join("denorm_ok.txt");
+    write(&p, "-0.01091203 -0.9771157 -0.2124285 7.0043797493");
+    assert!(rope3d::read_denorm(&p).is_ok());
+}
+
+#[test]
+fn configs_must_be_json_objects_and_class_lists_sets() {
+    use cobev_data::augmentation::augment::AugmentConfig;
+    let p = Path::new("aug.json");
+    for (text, found) in [("[]", "an array"), ("3", "a number"), ("null", "null")] {
+        has(
+            AugmentConfig::from_json(text, p),
+            &["aug.json", "expected a JSON object", found],
+        );
+    }
+    assert!(AugmentConfig::from_json("{}", p).is_ok());
+    let classes = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+    let e =
+        cobev_data::dataset::check_class_list(&classes(&["car", "pedestrian", "car"])).unwrap_err();
+    assert!(
+        e.contains("`car` twice") && e.contains("entries 0 and 2"),
+        "{e}"
+    );
+    assert!(cobev_data::dataset::check_class_list(&[]).is_err());
+    assert!(cobev_data::dataset::check_class_list(&classes(&["car", "pedestrian"])).is_ok());
+}

@@ -365,7 +365,16 @@ impl HeadConfig {
             ));
         }
         in_range_f64("init_bias", self.init_bias, -20.0, 20.0)?;
-        in_range("out_size_factor", self.out_size_factor, 1, 16)
+        // It only scales the target voxel (cell / osf) back to the cell (voxel · osf): a power
+        // of two keeps that round trip exact in f32.
+        if !self.out_size_factor.is_power_of_two() || self.out_size_factor > 16 {
+            return Err(ConfigError::new(
+                "out_size_factor",
+                self.out_size_factor.to_string(),
+                "1, 2, 4, 8 or 16",
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -722,8 +731,7 @@ impl DetectorConfig {
     /// values name the file and the field.
     pub fn from_json(text: &str, path: impl AsRef<Path>) -> Result<Self, DataError> {
         let path = path.as_ref();
-        let cfg: DetectorConfig = serde_json::from_str(text)
-            .map_err(|e| DataError::parse(path, e.line(), e.to_string()))?;
+        let cfg: DetectorConfig = cobev_data::error::parse_json_object(text, path)?;
         cfg.validate().map_err(|e| e.in_file(path))?;
         Ok(cfg)
     }
@@ -858,6 +866,14 @@ mod tests {
         // The default width is not written, so older configs keep their fingerprint.
         let j = serde_json::to_value(DetectorConfig::default()).unwrap();
         assert!(j["backbone"].get("width").is_none());
+
+        // out_size_factor only scales the target voxel and back: a power of two keeps it exact.
+        let mut c = DetectorConfig::default();
+        c.head.out_size_factor = 3;
+        let e = c.validate().unwrap_err();
+        assert!(e.field == "head.out_size_factor" && e.allowed.contains("1, 2, 4, 8 or 16"));
+        c.head.out_size_factor = 8;
+        c.validate().unwrap();
     }
 
     #[test]
@@ -877,6 +893,11 @@ mod tests {
             e.contains("r.json") && e.contains("targets.min_radius"),
             "{e}"
         );
+        // serde would read a struct from an array: `[]` is no config of defaults.
+        let e = DetectorConfig::from_json("[]", "a.json")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("a.json") && e.contains("found an array"), "{e}");
     }
 
     #[test]

@@ -20,6 +20,7 @@ use cobev_data::classes::ClassMap;
 use cobev_data::formats::dair::{alpha_bevheight, RyConvention};
 use cobev_data::formats::kitti::KittiObject;
 use cobev_data::frames::{image_extent, transform_point, CameraCalib, EgoBox, Vec3};
+use cobev_data::policy::PRED_DIM_RANGE_M;
 
 use crate::config::{BoxConvention, DetectorConfig};
 use crate::head::centerpoint_head::{HeadOutput, TaskOutput};
@@ -147,6 +148,7 @@ pub fn decode_task(
     let osf = spec.out_size_factor as f32;
     let r = spec.post_center_range;
     let mut per_sample = Vec::with_capacity(b);
+    let mut unphysical = 0usize;
     for bi in 0..b {
         let scores: Vec<f32> = heat[bi * n_cls * hw..(bi + 1) * n_cls * hw]
             .iter()
@@ -174,6 +176,10 @@ pub fn decode_task(
             if !(score > spec.score_threshold && inside) {
                 continue;
             }
+            if !is_physical(&code) {
+                unphysical += 1;
+                continue;
+            }
             dets.push(Detection {
                 ego_box: box_from_code(&code, spec.convention),
                 score,
@@ -184,7 +190,25 @@ pub fn decode_task(
         }
         per_sample.push(dets);
     }
+    if unphysical > 0 {
+        tracing::warn!(
+            "dropped {unphysical} detection(s) whose box is not finite or larger than {} m: \
+             the model's size or heading output has diverged",
+            PRED_DIM_RANGE_M.1
+        );
+    }
     Ok(per_sample)
+}
+
+/// Whether a decoded box `[x, y, z, l, w, h, yaw]` is one the prediction files can hold: finite,
+/// with sizes within [`PRED_DIM_RANGE_M`] (what the label reader accepts in a scored row). A
+/// diverged model (e.g. BatchNorm statistics recalibrated on one frame) emits exp(11) = 60 km
+/// sizes or NaN; such a box would be written and then refused by the evaluation that reads it.
+fn is_physical(code: &[f32; 7]) -> bool {
+    code.iter().all(|v| v.is_finite())
+        && code[3..6]
+            .iter()
+            .all(|&d| (PRED_DIM_RANGE_M.0..=PRED_DIM_RANGE_M.1).contains(&(d as f64)))
 }
 
 /// mmdet3d `circle_nms`: `centres[i] = (x, y, score)`; returns the kept indices in score order.
@@ -405,6 +429,42 @@ mod tests {
         assert_eq!(top_k(&v, 3), vec![1, 3, 2]);
         assert_eq!(top_k(&v, 10), vec![1, 3, 2, 4, 0]);
         assert!(top_k(&v, 0).is_empty());
+    }
+
+    /// A 1×2×2 map with two confident cells: one of 4.5 × 1.9 × 1.6 m, one whose log sizes
+    /// have diverged to 11 (60 km). Only the first is a detection: the prediction reader would
+    /// refuse the second (issue 24: `eval --recalibrate-bn 1` wrote l = 79 km, then failed
+    /// reading its own pred/*.txt).
+    #[test]
+    fn diverged_sizes_are_no_detection() {
+        use candle_core::Device;
+        let dev = Device::Cpu;
+        let cfg = DetectorConfig::default();
+        let spec = DecodeSpec::from_config(&cfg);
+        let map = |c: usize, v: &[f32]| Tensor::from_slice(v, (1, c, 2, 2), &dev).unwrap();
+        let (l, w, h) = (4.5f32.ln(), 1.9f32.ln(), 1.6f32.ln());
+        let out = TaskOutput {
+            heatmap: map(1, &[5.0, 5.0, -9.0, -9.0]),
+            reg: map(2, &[0.5; 8]),
+            height: map(1, &[0.8; 4]),
+            dim: map(
+                3,
+                &[l, 11.0, 0.0, 0.0, w, 11.0, 0.0, 0.0, h, 11.0, 0.0, 0.0],
+            ),
+            rot: map(2, &[0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0]),
+            vel: None,
+        };
+        let dets = decode_task(&out, 0, &spec).unwrap();
+        assert_eq!(dets[0].len(), 1);
+        let b = &dets[0][0].ego_box;
+        assert!((b.l * b.w * b.h - 4.5 * 1.9 * 1.6).abs() < 1e-3, "{b:?}");
+        let mut code = [0.0f32, 0.0, 0.0, 4.5, 1.9, 1.6, 0.0];
+        assert!(is_physical(&code));
+        code[4] = PRED_DIM_RANGE_M.1 as f32 * 2.0;
+        assert!(!is_physical(&code));
+        code[4] = 1.9;
+        code[6] = f32::NAN;
+        assert!(!is_physical(&code));
     }
 
     #[test]

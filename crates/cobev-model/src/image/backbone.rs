@@ -614,6 +614,7 @@ pub fn load_torchvision_weights(
         path: path.to_path_buf(),
         source: Box::new(e),
     };
+    cobev_data::error::check_regular_file(path)?;
     let mut magic = [0u8; 4];
     let is_zip = std::fs::File::open(path)
         .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut magic))

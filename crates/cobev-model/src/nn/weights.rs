@@ -96,6 +96,9 @@ pub enum WeightsError {
         path: PathBuf,
         source: Box<candle_core::Error>,
     },
+    /// The path is missing or is not a regular file.
+    #[error(transparent)]
+    File(#[from] cobev_data::DataError),
     #[error("weights from {source_name} do not fit the model: {report}")]
     Mismatch {
         source_name: String,
@@ -120,6 +123,7 @@ pub fn load_safetensors(
     opts: &LoadOptions,
 ) -> Result<WeightsReport, WeightsError> {
     let path = path.as_ref();
+    cobev_data::error::check_regular_file(path)?;
     let tensors =
         candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| WeightsError::Read {
             path: path.to_path_buf(),

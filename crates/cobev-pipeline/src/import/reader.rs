@@ -44,6 +44,7 @@ fn err(path: &Path, msg: impl Into<String>) -> PipelineError {
 
 /// The zip magic every `torch.save` file of torch ≥ 1.6 starts with.
 pub fn is_torch_zip(path: &Path) -> Result<bool> {
+    cobev_data::error::check_regular_file(path)?;
     let mut magic = [0u8; 4];
     let mut f = std::fs::File::open(path)
         .map_err(|e| PipelineError::Data(cobev_data::DataError::io(path, e)))?;
@@ -55,7 +56,7 @@ type Zip = zip::ZipArchive<std::io::BufReader<std::fs::File>>;
 impl TorchFile {
     /// Reads every tensor of the file's state_dict (see the module docs).
     pub fn open(path: &Path) -> Result<Self> {
-        if !path.is_file() {
+        if !path.exists() {
             return Err(err(path, "no such file"));
         }
         if !is_torch_zip(path)? {

@@ -311,8 +311,7 @@ pub struct VirtualLidarToCamera {
     pub extra: Map<String, Value>,
 }
 
-/// Largest |RᵀR − I| entry accepted for a rotation read from a file.
-pub const ROTATION_TOLERANCE: f64 = 1e-3;
+pub use crate::policy::ROTATION_TOLERANCE;
 
 impl VirtualLidarToCamera {
     /// The 4×4 virtual-LiDAR → camera (= ego → camera) transform.
@@ -358,16 +357,7 @@ pub fn read_extrinsic(path: impl AsRef<Path>) -> Result<VirtualLidarToCamera> {
             r[(i, j)] = x;
         }
     }
-    let ortho = (r.transpose() * r - Matrix3::identity()).abs().max();
-    if ortho > ROTATION_TOLERANCE || r.determinant() <= 0.0 {
-        return Err(at.err(
-            "rotation",
-            format!(
-                "not a rotation (|RᵀR − I| = {ortho:.2e}, det = {:.6})",
-                r.determinant()
-            ),
-        ));
-    }
+    crate::policy::check_rotation(&r).map_err(|e| at.err("rotation", e))?;
     let tv = at.get(m, "translation", "translation")?;
     let ta = tv
         .as_array()
@@ -382,6 +372,7 @@ pub fn read_extrinsic(path: impl AsRef<Path>) -> Result<VirtualLidarToCamera> {
             other => at.num(other, &f)?,
         };
     }
+    crate::policy::check_rigid(&r, &t).map_err(|e| at.err("translation", e))?;
     Ok(VirtualLidarToCamera {
         rotation: r,
         translation: t,
