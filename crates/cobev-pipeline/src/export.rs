@@ -513,6 +513,17 @@ pub fn camera_from_kitti(path: &Path, image_size: (u32, u32)) -> Result<CameraCa
     let k = c
         .k()
         .ok_or_else(|| cobev_data::DataError::invalid(path, "no P2 line"))?;
+    // The image size comes from the command line: K must fit it, as it must fit a dataset
+    // frame's image (`--image-size 1x1` with a 1920×1080 K is no camera).
+    cobev_data::policy::check_intrinsics(&k, Some(image_size)).map_err(|e| {
+        cobev_data::DataError::invalid(
+            path,
+            format!(
+                "`P2` with --image-size {}x{}: {e}",
+                image_size.0, image_size.1
+            ),
+        )
+    })?;
     let ego2cam = cobev_data::formats::kitti_layout::ego2cam_of(&c).ok_or_else(|| {
         cobev_data::DataError::invalid(path, "no Tr_velo_to_cam line: the camera pose is unknown")
     })?;
@@ -815,6 +826,22 @@ mod tests {
             .to_scalar::<f32>()
             .unwrap();
         assert!(d > 0.0 && d < 1e-2, "{d}");
+    }
+
+    /// `export --camera calib.txt --image-size W×H`: the size must be one K fits.
+    #[test]
+    fn a_calib_file_camera_must_fit_its_image_size() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("calib.txt");
+        let calib = cobev_data::formats::kitti_layout::kitti_calib_for(&CameraCalib::dair_like());
+        cobev_data::formats::kitti::write_calib(&p, &calib, Default::default()).unwrap();
+        let c = camera_from_kitti(&p, (1920, 1080)).unwrap();
+        assert!((c.fx() - 2181.246).abs() < 1e-6);
+        let e = camera_from_kitti(&p, (1, 1)).unwrap_err().to_string();
+        assert!(
+            e.contains("calib.txt") && e.contains("--image-size 1x1") && e.contains("cx"),
+            "{e}"
+        );
     }
 
     #[test]
