@@ -4,7 +4,7 @@
 //! Stock candle 0.11 runs a CPU conv2d at 12–25 GFLOP/s, its grad-input through a direct loop
 //! kernel with no GEMM, and grouped convs as one conv per group. Here the
 //! forward, the grad-input and the grad-weight are all im2col/col2im in cache-sized tiles plus a
-//! single-threaded AVX-512 GEMM per core ([`gemm`]), grouped convs are batched GEMMs, and the
+//! single-threaded AVX-512 GEMM per core ([`crate::matmul::gemm`]), grouped convs are batched GEMMs, and the
 //! kernels are generic over f32 (training) and f64 (gradient checks). See `kernels.rs` for the
 //! tiling and the parallel decomposition of each pass.
 //!
@@ -19,20 +19,20 @@
 //! candle, through [`conv2d_candle`], which sidesteps candle's stride-2 backward bug.
 
 pub mod bench;
-pub mod gemm;
 mod geom;
 mod im2col;
 mod kernels;
+pub mod scratch;
 
 use crate::kernel::storage_slice;
 use candle_core::backend::BackendStorage;
 use candle_core::{
     bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType,
 };
-use gemm::Float;
 #[doc(hidden)]
 pub use kernels::set_tile_pixels_override;
 use kernels::Geom;
+use scratch::Float;
 use std::sync::atomic::{AtomicU8, Ordering};
 
 /// Stride, zero padding, dilation (each `[along H, along W]`) and groups of a convolution.

@@ -31,6 +31,7 @@
 //! of measure zero (sample coordinates exactly on an integer at the border).
 
 use crate::kernel::{contiguous_slice, Real};
+use crate::matmul::{gemm_parallel, MatMut, MatRef};
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor};
 use rayon::prelude::*;
@@ -387,77 +388,6 @@ fn offset_gradient<T: Real>(xb: &[T], taps: &[Tap<T>], gcol: &[T], goff: &mut [T
     }
 }
 
-/// A row-major-or-strided matrix operand: `(data, row stride, column stride)`.
-type Operand<'a, T> = (&'a [T], usize, usize);
-
-fn max_index(rows: usize, cols: usize, rs: usize, cs: usize) -> usize {
-    (rows - 1) * rs + (cols - 1) * cs
-}
-
-/// `dst[m×n] (+)= lhs[m×k] · rhs[k×n]`, each operand with explicit strides. `T` is f32 or f64.
-#[allow(clippy::too_many_arguments)]
-fn gemm<T: Real>(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: &mut [T],
-    dst_rs: usize,
-    dst_cs: usize,
-    accumulate: bool,
-    lhs: Operand<'_, T>,
-    rhs: Operand<'_, T>,
-) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        if !accumulate {
-            for r in 0..m {
-                for c in 0..n {
-                    dst[r * dst_rs + c * dst_cs] = T::ZERO;
-                }
-            }
-        }
-        return;
-    }
-    // The raw gemm call below reads and writes exactly these extents.
-    assert!(max_index(m, n, dst_rs, dst_cs) < dst.len());
-    assert!(max_index(m, k, lhs.1, lhs.2) < lhs.0.len());
-    assert!(max_index(k, n, rhs.1, rhs.2) < rhs.0.len());
-    let threads = candle_core::utils::get_num_threads();
-    let par = if threads > 1 {
-        gemm::Parallelism::Rayon(threads)
-    } else {
-        gemm::Parallelism::None
-    };
-    // SAFETY: the asserts above bound every element the kernel touches; T is f32 or f64
-    // (the only `Real` impls), which gemm supports; dst does not alias lhs or rhs (it is a
-    // distinct &mut borrow).
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            dst_cs as isize,
-            dst_rs as isize,
-            accumulate,
-            lhs.0.as_ptr(),
-            lhs.2 as isize,
-            lhs.1 as isize,
-            rhs.0.as_ptr(),
-            rhs.2 as isize,
-            rhs.1 as isize,
-            T::ONE,
-            T::ONE,
-            false,
-            false,
-            false,
-            par,
-        )
-    }
-}
-
 fn forward_kernel<T: Real>(x: &[T], off: &[T], wt: &[T], geo: &Geometry) -> Vec<T> {
     let (k, p, hw) = (geo.k(), geo.p(), geo.hw());
     let (cin_g, cout_g) = (geo.cin_g(), geo.cout_g());
@@ -471,16 +401,11 @@ fn forward_kernel<T: Real>(x: &[T], off: &[T], wt: &[T], geo: &Geometry) -> Vec<
         fill_columns(xb, &taps, &mut col, geo);
         let ob = &mut out[bi * geo.cout * p..(bi + 1) * geo.cout * p];
         for g in 0..geo.cfg.groups {
-            gemm(
-                cout_g,
-                p,
-                kc,
-                &mut ob[g * cout_g * p..(g + 1) * cout_g * p],
-                p,
-                1,
+            gemm_parallel(
+                MatMut::row_major(&mut ob[g * cout_g * p..(g + 1) * cout_g * p], cout_g, p, p),
                 false,
-                (&wt[g * cout_g * kc..(g + 1) * cout_g * kc], kc, 1),
-                (&col[g * kc * p..(g + 1) * kc * p], p, 1),
+                MatRef::row_major(&wt[g * cout_g * kc..(g + 1) * cout_g * kc], cout_g, kc, kc),
+                MatRef::row_major(&col[g * kc * p..(g + 1) * kc * p], kc, p, p),
             );
         }
     }
@@ -508,30 +433,25 @@ fn backward_kernel<T: Real>(x: &[T], off: &[T], wt: &[T], gout: &[T], geo: &Geom
         fill_columns(xb, &taps, &mut col, geo);
         // grad_weight_g += grad_out_g [cout_g, P] · col_gᵀ [P, kc]
         for g in 0..geo.cfg.groups {
-            gemm(
-                cout_g,
-                kc,
-                p,
-                &mut gw[g * cout_g * kc..(g + 1) * cout_g * kc],
-                kc,
-                1,
+            gemm_parallel(
+                MatMut::row_major(
+                    &mut gw[g * cout_g * kc..(g + 1) * cout_g * kc],
+                    cout_g,
+                    kc,
+                    kc,
+                ),
                 true,
-                (&gob[g * cout_g * p..(g + 1) * cout_g * p], p, 1),
-                (&col[g * kc * p..(g + 1) * kc * p], 1, p),
+                MatRef::row_major(&gob[g * cout_g * p..(g + 1) * cout_g * p], cout_g, p, p),
+                MatRef::row_major(&col[g * kc * p..(g + 1) * kc * p], kc, p, p).t(),
             );
         }
         // grad_col_g [kc, P] = weight_gᵀ [kc, cout_g] · grad_out_g [cout_g, P]; reuses `col`.
         for g in 0..geo.cfg.groups {
-            gemm(
-                kc,
-                p,
-                cout_g,
-                &mut col[g * kc * p..(g + 1) * kc * p],
-                p,
-                1,
+            gemm_parallel(
+                MatMut::row_major(&mut col[g * kc * p..(g + 1) * kc * p], kc, p, p),
                 false,
-                (&wt[g * cout_g * kc..(g + 1) * cout_g * kc], 1, kc),
-                (&gob[g * cout_g * p..(g + 1) * cout_g * p], p, 1),
+                MatRef::row_major(&wt[g * cout_g * kc..(g + 1) * cout_g * kc], cout_g, kc, kc).t(),
+                MatRef::row_major(&gob[g * cout_g * p..(g + 1) * cout_g * p], cout_g, p, p),
             );
         }
         scatter_columns(

@@ -14,6 +14,7 @@ pub mod dcn;
 pub mod dispatch;
 pub mod gradcheck;
 pub mod kernel;
+pub mod matmul;
 pub mod maxpool;
 pub mod parity_cases;
 pub mod relu;

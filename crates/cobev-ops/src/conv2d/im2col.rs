@@ -7,8 +7,8 @@
 //! the tap falls into the zero padding. These rows are exactly the K dimension of the GEMMs, so
 //! a group's rows are contiguous and the weight `[O, C/g, kh, kw]` is the GEMM's row-major A.
 
-use super::gemm::Float;
 use super::geom::Geom;
+use super::scratch::Float;
 
 /// For kernel column `j`: the output columns `ox` whose tap lands inside the input row
 /// (`0 ≤ ox·sw + j·dw − pw < w`), as the half-open range `lo..hi` (clipped to the output width),

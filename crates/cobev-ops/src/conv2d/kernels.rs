@@ -16,10 +16,11 @@
 //! Grouped convolutions are G GEMMs per tile on slices of the same column buffer (not G
 //! separate convolutions), so a 4-group conv costs what its FLOPs say.
 
-use super::gemm::{gemm, Float, MatMut, MatRef};
 pub(crate) use super::geom::Geom;
 use super::im2col::{col2im_add, im2col};
+use super::scratch::Float;
 use crate::kernel::DisjointWrites;
+use crate::matmul::{gemm, MatMut, MatRef};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicUsize, Ordering};
 

@@ -1,4 +1,5 @@
-//! The one GEMM every fast convolution goes through: `C (+)= A · B` on strided row/column views.
+//! The one GEMM every CPU kernel goes through (the convolutions, the deformable convolution):
+//! `C (+)= A · B` on strided row/column views.
 //!
 //! Backed by the `gemm` crate (the one candle itself uses) with its `x86-v4` feature, which adds
 //! AVX-512 micro-kernels chosen at run time (machines without AVX-512 keep the AVX2/FMA ones).
@@ -8,44 +9,11 @@
 //! the feature (OpenBLAS 1.2–1.7× faster). So the pure-Rust GEMM wins and the project needs no
 //! system BLAS (docs/performance.md, "Convolutions").
 //!
-//! Every call here is single-threaded: the convolution kernels parallelise over tiles with rayon
-//! themselves, one GEMM per core, so nothing oversubscribes the cores.
+//! [`gemm`] is single-threaded: the convolution kernels parallelise over tiles with rayon
+//! themselves, one GEMM per core, so nothing oversubscribes the cores. [`gemm_parallel`] splits
+//! one GEMM over candle's threads (the deformable convolution, whose GEMMs run one at a time).
 
 use crate::kernel::Real;
-
-/// The float types the conv kernels are generic over ([`Real`]: f32 for training, f64 for
-/// gradient checks), with a per-thread scratch buffer.
-pub trait Float: Real + Default + PartialEq + std::fmt::Debug {
-    /// Runs `f` on this thread's scratch buffer of at least `len` elements (contents
-    /// unspecified). The conv kernels' column tiles live there, so repeated convs reuse warm,
-    /// already-mapped memory instead of page-faulting fresh multi-MiB buffers on every tile
-    /// (first-touch costs as much as the write itself on this machine). Reentrant use on one
-    /// thread gets a fresh buffer.
-    fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R;
-}
-
-macro_rules! impl_float {
-    ($t:ty, $tls:ident) => {
-        thread_local! {
-            static $tls: std::cell::RefCell<Vec<$t>> = const { std::cell::RefCell::new(Vec::new()) };
-        }
-        impl Float for $t {
-            fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R {
-                $tls.with(|cell| match cell.try_borrow_mut() {
-                    Ok(mut v) => {
-                        if v.len() < len {
-                            v.resize(len, 0.0);
-                        }
-                        f(&mut v[..len])
-                    }
-                    Err(_) => f(&mut vec![0.0; len]),
-                })
-            }
-        }
-    };
-}
-impl_float!(f32, SCRATCH_F32);
-impl_float!(f64, SCRATCH_F64);
 
 /// A read-only `rows × cols` matrix inside a slice: element `(i, j)` is `data[i·rs + j·cs]`.
 #[derive(Clone, Copy, Debug)]
@@ -163,7 +131,33 @@ impl<'a, T> MatMut<'a, T> {
 ///
 /// Panics on mismatched dimensions (a caller bug). The views may have any strides, including
 /// transposed ones; the GEMM packs its operands, so a transposed view costs little.
-pub fn gemm<T: Float>(c: MatMut<'_, T>, accumulate: bool, a: MatRef<'_, T>, b: MatRef<'_, T>) {
+pub fn gemm<T: Real>(c: MatMut<'_, T>, accumulate: bool, a: MatRef<'_, T>, b: MatRef<'_, T>) {
+    gemm_with(c, accumulate, a, b, gemm::Parallelism::None)
+}
+
+/// [`gemm`] split over candle's threads (`candle_core::utils::get_num_threads`).
+pub fn gemm_parallel<T: Real>(
+    c: MatMut<'_, T>,
+    accumulate: bool,
+    a: MatRef<'_, T>,
+    b: MatRef<'_, T>,
+) {
+    let threads = candle_core::utils::get_num_threads();
+    let par = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    gemm_with(c, accumulate, a, b, par)
+}
+
+fn gemm_with<T: Real>(
+    c: MatMut<'_, T>,
+    accumulate: bool,
+    a: MatRef<'_, T>,
+    b: MatRef<'_, T>,
+    par: gemm::Parallelism,
+) {
     let (m, n, k) = (c.rows, c.cols, a.cols);
     assert!(
         a.rows == m && b.rows == k && b.cols == n,
@@ -212,7 +206,7 @@ pub fn gemm<T: Float>(c: MatMut<'_, T>, accumulate: bool, a: MatRef<'_, T>, b: M
             false,
             false,
             false,
-            gemm::Parallelism::None,
+            par,
         );
     }
 }
