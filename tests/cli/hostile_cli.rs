@@ -32,20 +32,11 @@ fn run_watched(args: &[&str]) -> (bool, String) {
 }
 
 #[cfg(unix)]
-fn mkfifo(p: &Path) {
-    let ok = std::process::Command::new("mkfifo")
-        .arg(p)
-        .status()
-        .is_ok_and(|st| st.success());
-    assert!(ok, "mkfifo {} failed", p.display());
-}
-
-#[cfg(unix)]
 #[test]
 fn special_files_in_place_of_inputs_are_errors_that_name_them() {
     let dir = tempfile::tempdir().unwrap();
     let fifo = dir.path().join("config.json");
-    mkfifo(&fifo);
+    cobev_testkit::mkfifo(&fifo);
     let f = s(&fifo);
     let out = dir.path().join("out");
     let o = s(&out);

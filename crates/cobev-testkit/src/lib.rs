@@ -11,3 +11,13 @@
 
 pub mod fixtures;
 pub mod fuzz;
+
+/// Makes a FIFO at `p` (the hostile-input tests put one where an input file belongs).
+#[cfg(unix)]
+pub fn mkfifo(p: &std::path::Path) {
+    let ok = std::process::Command::new("mkfifo")
+        .arg(p)
+        .status()
+        .is_ok_and(|st| st.success());
+    assert!(ok, "mkfifo {} failed", p.display());
+}

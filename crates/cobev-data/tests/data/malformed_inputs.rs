@@ -264,21 +264,11 @@ fn within_20s<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> T {
 }
 
 #[cfg(unix)]
-fn mkfifo(p: &Path) {
-    let ok = std::process::Command::new("mkfifo")
-        .arg(p)
-        .status()
-        .map(|s| s.success())
-        .unwrap_or(false);
-    assert!(ok, "mkfifo {} failed", p.display());
-}
-
-#[cfg(unix)]
 #[test]
 fn special_files_in_place_of_inputs_are_refused_without_opening_them() {
     let dir = tempfile::tempdir().unwrap();
     let fifo = dir.path().join("calib.txt");
-    mkfifo(&fifo);
+    cobev_testkit::mkfifo(&fifo);
     let loop_a = dir.path().join("loop_a");
     std::os::unix::fs::symlink(dir.path().join("loop_b"), &loop_a).unwrap();
     std::os::unix::fs::symlink(&loop_a, dir.path().join("loop_b")).unwrap();
