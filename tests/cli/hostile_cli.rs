@@ -2,7 +2,6 @@
 //! numbers, and the log's colour codes. Each case must end in a clean error that names the
 //! input, never a hang or a panic.
 
-use std::path::Path;
 use std::time::{Duration, Instant};
 
 use crate::common::*;
