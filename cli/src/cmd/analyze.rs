@@ -123,8 +123,8 @@ fn match_radius(s: &str) -> Result<f64, String> {
 fn run_errors(a: &Args) -> anyhow::Result<()> {
     let spec = error_spec(a)?;
     let (report, written) = if !a.checkpoint.is_empty() {
+        use cobev_pipeline::commands::run::{analyze_errors_checkpoint, AnalysisInput};
         use cobev_pipeline::config::TrainConfig;
-        use cobev_pipeline::run::{analyze_errors_checkpoint, AnalysisInput};
         if a.checkpoint.len() != 1 {
             bail!("--errors analyses one --checkpoint at a time");
         }
@@ -149,7 +149,7 @@ fn run_errors(a: &Args) -> anyhow::Result<()> {
             eprintln!("warning: {w}");
         }
         let report = cobev_eval::error_analysis::error_analysis(&frames, &cfg, &spec, &sel)?;
-        let written = cobev_pipeline::analysis::write_error_analysis(&report, &a.out)?;
+        let written = cobev_pipeline::evaluation::analysis::write_error_analysis(&report, &a.out)?;
         (report, written)
     };
     print!("{}", report.table());
@@ -213,8 +213,8 @@ fn selection(a: &Args, cfg: &mut cobev_eval::EvalConfig) -> anyhow::Result<ApSel
 }
 
 fn run_checkpoints(a: &Args, by: BinBy) -> anyhow::Result<()> {
+    use cobev_pipeline::commands::run::{analyze_checkpoints, AnalysisInput};
     use cobev_pipeline::config::TrainConfig;
-    use cobev_pipeline::run::{analyze_checkpoints, AnalysisInput};
     let configs: Vec<PathBuf> = match (a.train_config.len(), &a.input.config) {
         (0, Some(c)) => vec![c.clone(); a.checkpoint.len()],
         (1, _) => vec![a.train_config[0].clone(); a.checkpoint.len()],
@@ -255,7 +255,7 @@ fn run_checkpoints(a: &Args, by: BinBy) -> anyhow::Result<()> {
         BinBy::Range => "range",
         BinBy::Height => "height",
     };
-    let run = cobev_pipeline::run::AnalyzeRun {
+    let run = cobev_pipeline::commands::run::AnalyzeRun {
         split: a.split.clone(),
         spec,
         sel: Some(sel.clone()),

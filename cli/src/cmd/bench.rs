@@ -1,11 +1,11 @@
 //! `cobev bench`: stock candle against the project's convolutions, side by side in one run, on
 //! the conv shapes of the DAIR-V2X-I R50 configuration at 864×1536 (forward, and forward +
 //! backward of input and weight), or (`--model`) on whole networks of the detector. The
-//! measurements are `cobev_pipeline::conv_bench` and `cobev_pipeline::step_bench`; this prints
+//! measurements are `cobev_pipeline::bench::conv_bench` and `cobev_pipeline::bench::step_bench`; this prints
 //! their markdown tables (docs/performance.md keeps the figures).
 
 use anyhow::Context;
-use cobev_pipeline::conv_bench::{bench_layers, bench_network, load_average};
+use cobev_pipeline::bench::conv_bench::{bench_layers, bench_network, load_average};
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -78,7 +78,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `--model train-step`: the project's training step (`cobev_pipeline::step_bench`).
+/// `--model train-step`: the project's training step (`cobev_pipeline::bench::step_bench`).
 fn run_train_step(a: &Args) -> anyhow::Result<()> {
     let path = a
         .config
@@ -86,7 +86,7 @@ fn run_train_step(a: &Args) -> anyhow::Result<()> {
         .context("--model train-step needs --config (a training config)")?;
     let cfg = cobev_pipeline::config::TrainConfig::from_file(path)?;
     let load_before = load_average();
-    let r = cobev_pipeline::step_bench::bench_train_step(&cfg, a.batch, a.steps, a.warmup)?;
+    let r = cobev_pipeline::bench::step_bench::bench_train_step(&cfg, a.batch, a.steps, a.warmup)?;
     let m = &r.median;
     println!(
         "{}: {} parameters, batch {}, {} rayon threads; load average {load_before} before, {} after\n\

@@ -1,8 +1,8 @@
 use std::path::PathBuf;
 
 use cobev_model::config::DetectorConfig;
+use cobev_pipeline::commands::run::ceiling;
 use cobev_pipeline::config::TrainConfig;
-use cobev_pipeline::run::ceiling;
 use cobev_pipeline::split_evaluation::EvalRun;
 
 /// The geometric ceiling of a detector config: ground-truth boxes snapped to what the config

@@ -5,9 +5,9 @@ use anyhow::Context;
 use cobev_data::dataset::Source;
 use cobev_data::formats::dair::DairDataset;
 use cobev_eval::binned::{ApSelect, BinSpec};
-use cobev_pipeline::analysis::{analyze_run, camera_heights, write_analysis};
+use cobev_pipeline::commands::run::{eval_checkpoint, train_config};
 use cobev_pipeline::config::TrainConfig;
-use cobev_pipeline::run::{eval_checkpoint, train_config};
+use cobev_pipeline::evaluation::analysis::{analyze_run, camera_heights, write_analysis};
 use cobev_pipeline::setup::{deadline_in, TrainRun};
 use cobev_pipeline::split_evaluation::EvalRun;
 use cobev_synth::{generate, SynthConfig, SynthSummary};
@@ -108,7 +108,7 @@ fn demo_config(out: &Path, data: &SynthSummary) -> anyhow::Result<TrainConfig> {
 }
 
 /// Pictures of the first val frames: the detections scoring at least `min_score` over the
-/// ground truth (`cobev_pipeline::overlay`).
+/// ground truth (`cobev_pipeline::evaluation::overlay`).
 fn step_overlays(
     out: &Path,
     cfg: &TrainConfig,
@@ -119,8 +119,12 @@ fn step_overlays(
     let mut written = Vec::new();
     for (i, f) in frames.iter().enumerate().take(4) {
         let s = ds.load(i)?;
-        let panel =
-            cobev_pipeline::overlay::detection_panel(&s, &f.pred, &cfg.model.grid, min_score);
+        let panel = cobev_pipeline::evaluation::overlay::detection_panel(
+            &s,
+            &f.pred,
+            &cfg.model.grid,
+            min_score,
+        );
         let p = out.join("overlays").join(format!("{}.png", s.id));
         cobev_viz::save_png(&panel, &p)?;
         written.push(p);

@@ -1,9 +1,9 @@
-//! `cobev device-check`: a device against this binary's CPU kernels (`cobev_pipeline::device_check`).
+//! `cobev device-check`: a device against this binary's CPU kernels (`cobev_pipeline::bench::device_check`).
 
 use std::path::PathBuf;
 
 use anyhow::Context;
-use cobev_pipeline::device_check::{run as check, DeviceCheckOptions};
+use cobev_pipeline::bench::device_check::{run as check, DeviceCheckOptions};
 
 /// Every custom op, one training step of each config (loss terms and gradient norm) and timings
 /// on `--device`, against the CPU kernels. `--device cpu` checks the device-generic paths on the

@@ -207,7 +207,7 @@ pub struct CheckpointArgs {
 }
 
 fn run_checkpoint(a: &Args, ckpt: &Path) -> anyhow::Result<()> {
-    use cobev_pipeline::evaluation::RangeBand;
+    use cobev_pipeline::evaluation::protocol::RangeBand;
     let cfg_path = a
         .input
         .config
@@ -237,7 +237,7 @@ fn run_checkpoint(a: &Args, ckpt: &Path) -> anyhow::Result<()> {
         recalibrate_bn: a.model.recalibrate_bn,
     };
     cobev_pipeline::outdir::EVAL_CHECKPOINT.clear_owned(&a.model.out, a.model.force)?;
-    let o = match cobev_pipeline::run::eval_checkpoint(&cfg, ckpt, &run) {
+    let o = match cobev_pipeline::commands::run::eval_checkpoint(&cfg, ckpt, &run) {
         Ok(o) => o,
         Err(e) => {
             // A failed run leaves no partial predictions behind.

@@ -2,7 +2,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use cobev_pipeline::config::TrainConfig;
-use cobev_pipeline::export::{camera_from_kitti, camera_of_frame, export, ExportOptions};
+use cobev_pipeline::deploy::export::{camera_from_kitti, camera_of_frame, export, ExportOptions};
 
 /// Write a deployment bundle: BatchNorm folded into the convolutions, weights as safetensors
 /// (f32 or f16), the model config and, for a fixed roadside camera, its lifting/pooling index
@@ -91,7 +91,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if a.weights_only {
         // Check the checkpoint against the config first, as for a bundle.
         cobev_pipeline::model::from_checkpoint(&a.checkpoint, &cfg.model)?;
-        cobev_pipeline::export::export_weights_checkpoint(&a.checkpoint, a.f16, &a.out)?;
+        cobev_pipeline::deploy::export::export_weights_checkpoint(&a.checkpoint, a.f16, &a.out)?;
         println!(
             "weights-only checkpoint {} ({})",
             a.out.display(),

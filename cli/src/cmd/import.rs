@@ -2,7 +2,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use cobev_model::config::{DetectorConfig, FusionMethod, LiftingMode};
-use cobev_pipeline::import::{import, ImportOptions, Source, OUTPUT};
+use cobev_pipeline::commands::import::{import, ImportOptions, Source, OUTPUT};
 
 /// Read official PyTorch weights without Python — a CoBEV / BEVHeight Lightning `.ckpt` or a
 /// torchvision ResNet `.pth` — check every name and shape against the model, and write a

@@ -1,6 +1,6 @@
 use std::path::PathBuf;
 
-use cobev_pipeline::export::{infer_images, load_bundle};
+use cobev_pipeline::deploy::export::{infer_images, load_bundle};
 
 /// Run a deployment bundle on images: KITTI rows (<out>/<stem>.txt) and overlays
 /// (<out>/<stem>.png).
@@ -33,7 +33,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let calib = match &a.camera {
         Some(c) => {
             let size = cobev_data::formats::image_io::image_size(&a.images[0])?;
-            Some(cobev_pipeline::export::camera_from_kitti(c, size)?)
+            Some(cobev_pipeline::deploy::export::camera_from_kitti(c, size)?)
         }
         None => None,
     };

@@ -1,7 +1,7 @@
 use std::path::PathBuf;
 
+use cobev_pipeline::commands::learning_curve::learning_curve;
 use cobev_pipeline::config::TrainConfig;
-use cobev_pipeline::learning_curve::learning_curve;
 
 /// Evaluate every checkpoint of a training run: headline AP against the step (curve.json,
 /// curve.png), per split.

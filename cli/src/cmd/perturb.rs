@@ -1,10 +1,10 @@
 use std::path::PathBuf;
 
 use cobev_data::augmentation::perturb::PerturbConfig;
+use cobev_pipeline::commands::run::perturb_checkpoint;
 use cobev_pipeline::config::TrainConfig;
-use cobev_pipeline::inference::InferOptions;
-use cobev_pipeline::robustness::{conditions, SweepOptions};
-use cobev_pipeline::run::perturb_checkpoint;
+use cobev_pipeline::evaluation::inference::InferOptions;
+use cobev_pipeline::evaluation::robustness::{conditions, SweepOptions};
 
 /// The paper's robustness sweep: evaluate a checkpoint under seeded calibration noise (focal
 /// scale ~ N(1, 0.2), roll and pitch ~ N(0°, 1.67°), image warped consistently).

@@ -1,8 +1,8 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
+use cobev_pipeline::commands::run::train_config;
 use cobev_pipeline::config::TrainConfig;
-use cobev_pipeline::run::train_config;
 use cobev_pipeline::setup::{deadline_in, TrainRun};
 
 /// Train the detector of a config (AdamW, the reference LR schedule, gradient clipping,
@@ -63,7 +63,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         allow_config_change: a.allow_config_change,
     };
     let s = match &a.teacher {
-        Some(t) => cobev_pipeline::distill::train_student(&cfg, &run, t),
+        Some(t) => cobev_pipeline::commands::distill::train_student(&cfg, &run, t),
         None => train_config(&cfg, &run),
     }
     .with_context(|| format!("training {}", a.config.display()))?;

@@ -37,8 +37,8 @@ use cobev_model::distillation::teacher::TeacherConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{PipelineError, Result};
-use crate::evaluation::EvalSpec;
-use crate::train::{within, TrainOptions};
+use crate::evaluation::protocol::EvalSpec;
+use crate::training::train::{within, TrainOptions};
 
 /// The data section.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

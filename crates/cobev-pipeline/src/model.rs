@@ -20,13 +20,13 @@ use cobev_model::head::decode::{to_kitti, KittiExport};
 use cobev_model::nn::Dropout;
 use rayon::prelude::*;
 
-use crate::checkpoint::{self, CheckpointState};
 use crate::config::NOT_IN_WEIGHTS;
 use crate::error::{PipelineError, Result};
-use crate::inference::{perturb_sample, InferFrame, Predictor};
-use crate::init::seeded_var_builder;
-use crate::loader::mix64;
-use crate::train::{BatchLoader, Losses, TrainModel};
+use crate::evaluation::inference::{perturb_sample, InferFrame, Predictor};
+use crate::training::checkpoint::{self, CheckpointState};
+use crate::training::init::seeded_var_builder;
+use crate::training::loader::mix64;
+use crate::training::train::{BatchLoader, Losses, TrainModel};
 
 /// A detector with seeded weights (a pure function of `seed` and the parameter names).
 pub fn build(cfg: &DetectorConfig, seed: u64) -> Result<(VarMap, Detector)> {
@@ -44,7 +44,7 @@ pub fn build(cfg: &DetectorConfig, seed: u64) -> Result<(VarMap, Detector)> {
 /// [`check_memory`] for a training step of `batch` samples of the detector built on `varmap`
 /// (its activations by the config's estimate, plus four f32 per stored tensor element).
 pub fn check_training_memory(cfg: &DetectorConfig, varmap: &VarMap, batch: usize) -> Result<()> {
-    let elems: usize = crate::checkpoint::varmap_tensors(varmap)
+    let elems: usize = crate::training::checkpoint::varmap_tensors(varmap)
         .values()
         .map(|t| t.elem_count())
         .sum();
@@ -120,7 +120,7 @@ pub fn from_checkpoint(
     let (dir, state) = checkpoint_for(path, cfg)?;
     let (vm, det) = build(cfg, state.seed)?;
     // A distilled student's checkpoint also holds its training-only distill adapter.
-    crate::checkpoint::load_detector_weights(&dir, &vm)?;
+    crate::training::checkpoint::load_detector_weights(&dir, &vm)?;
     Ok((vm, det, state))
 }
 

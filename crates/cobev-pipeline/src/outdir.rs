@@ -149,10 +149,10 @@ impl Owned<'_> {
 pub const EXPORT_BUNDLE: Owned<'static> = Owned {
     command: "export",
     files: &[
-        crate::export::BUNDLE_WEIGHTS,
-        crate::export::BUNDLE_TABLES,
-        crate::export::BUNDLE_MODEL,
-        crate::export::BUNDLE_INFO,
+        crate::deploy::export::BUNDLE_WEIGHTS,
+        crate::deploy::export::BUNDLE_TABLES,
+        crate::deploy::export::BUNDLE_MODEL,
+        crate::deploy::export::BUNDLE_INFO,
     ],
     extensions: &[],
     dirs: &[],
@@ -161,7 +161,10 @@ pub const EXPORT_BUNDLE: Owned<'static> = Owned {
 /// `cobev export --weights-only`: a checkpoint folder.
 pub const EXPORT_WEIGHTS: Owned<'static> = Owned {
     command: "export --weights-only",
-    files: &[crate::checkpoint::MODEL_FILE, crate::checkpoint::STATE_FILE],
+    files: &[
+        crate::training::checkpoint::MODEL_FILE,
+        crate::training::checkpoint::STATE_FILE,
+    ],
     extensions: &[],
     dirs: &[],
 };

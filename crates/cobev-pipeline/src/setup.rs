@@ -16,11 +16,11 @@ use cobev_data::DataError;
 use cobev_eval::EvalConfig;
 use cobev_model::config::CameraNorm;
 
-use crate::checkpoint;
 use crate::config::TrainConfig;
 use crate::error::{PipelineError, Result};
 use crate::model::SampleLoader;
-use crate::train::{RunSpec, TrainOptions};
+use crate::training::checkpoint;
+use crate::training::train::{RunSpec, TrainOptions};
 
 /// Tells glibc's allocator to keep freed memory in the process instead of returning it to the
 /// OS (no trimming of the heap top, no mmap for large blocks). A training step frees nearly
@@ -63,7 +63,7 @@ pub fn configure_candle_threads() {
 /// Turns `train.precision` into the ops' autocast: on a GPU the convolutions then run in
 /// bf16 / f16; on the CPU (where candle's half convs are slower, and bf16 ones missing) the run
 /// stays f32, with a warning.
-pub fn configure_precision(p: crate::train::Precision) -> Result<()> {
+pub fn configure_precision(p: crate::training::train::Precision) -> Result<()> {
     let half = p.half();
     if half.is_some() && !crate::device::on_gpu() {
         tracing::warn!(
@@ -470,7 +470,7 @@ impl TrainingSetup {
             && run.init_from.is_none()
             && !run.resume
         {
-            let seed0 = crate::loader::epoch_seed(self.opts.seed, 0);
+            let seed0 = crate::training::loader::epoch_seed(self.opts.seed, 0);
             loader.set_camera_norm_stats(varmap, CAMERA_NORM_SAMPLES, seed0)?;
         }
         Ok(())

@@ -10,8 +10,10 @@ use cobev_eval::{EvalConfig, EvalResult};
 use serde_json::json;
 
 use crate::error::Result;
-use crate::evaluation::{evaluate, evaluate_in_range, headline_table, write_report, RangeBand};
-use crate::inference::{run_inference, InferOptions, Predictor};
+use crate::evaluation::inference::{run_inference, InferOptions, Predictor};
+use crate::evaluation::protocol::{
+    evaluate, evaluate_in_range, headline_table, write_report, RangeBand,
+};
 use crate::model::DetectorPredictor;
 
 /// The headline numbers of a result as JSON (`{class: [easy, moderate, hard]}` and a label).

@@ -16,7 +16,7 @@ use image::{Rgb, RgbImage};
 use nalgebra::Matrix3;
 
 use crate::error::Result;
-use crate::inference::{ground_truth, InferFrame, Predictor};
+use crate::evaluation::inference::{ground_truth, InferFrame, Predictor};
 
 /// A camera 6 m above the ground, looking along ego +x, pitched 12° down; 640×360 px.
 pub fn camera() -> CameraCalib {

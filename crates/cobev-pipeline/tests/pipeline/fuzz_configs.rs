@@ -212,14 +212,14 @@ fn safetensors_reader_never_panics() {
     );
     candle_core::safetensors::save(&t, &seed_path).unwrap();
     let seed = std::fs::read(&seed_path).unwrap();
-    cobev_pipeline::checkpoint::load_tensors(&seed_path).unwrap();
+    cobev_pipeline::training::checkpoint::load_tensors(&seed_path).unwrap();
     let p = dir.path().join("model.safetensors");
     let mut rng = Rng(56);
     let (mut ok, mut err) = (0, 0);
     let mut budget = Budget::new("safetensors", 400);
     while budget.more() {
         std::fs::write(&p, mutate_bytes(&seed, &mut rng)).unwrap();
-        match cobev_pipeline::checkpoint::load_tensors(&p) {
+        match cobev_pipeline::training::checkpoint::load_tensors(&p) {
             Ok(_) => ok += 1,
             Err(e) => {
                 assert!(e.to_string().contains("model.safetensors"), "{e}");
@@ -245,8 +245,8 @@ fn checkpoint_state_parser_never_panics() {
     let mut budget = Budget::new("checkpoint_state", 400);
     while budget.more() {
         std::fs::write(ck.join("state.json"), mutate(&seed, &mut rng)).unwrap();
-        match cobev_pipeline::checkpoint::read_state(&ck)
-            .and_then(|st| cobev_pipeline::checkpoint::check_config(&ck, &st, &model))
+        match cobev_pipeline::training::checkpoint::read_state(&ck)
+            .and_then(|st| cobev_pipeline::training::checkpoint::check_config(&ck, &st, &model))
         {
             Ok(_) => ok += 1,
             Err(_) => err += 1,
@@ -260,13 +260,15 @@ fn checkpoint_state_parser_never_panics() {
 /// `config_hash` checked, never a panic.
 #[test]
 fn bundle_info_parser_never_panics() {
-    use cobev_pipeline::export::{BundleInfo, BUNDLE_FORMAT, BUNDLE_INFO, BUNDLE_MODEL};
+    use cobev_pipeline::deploy::export::{BundleInfo, BUNDLE_FORMAT, BUNDLE_INFO, BUNDLE_MODEL};
     let cfg = DetectorConfig::from_json_file(repo().join("configs/tiny.json")).unwrap();
     let info = BundleInfo {
         format: BUNDLE_FORMAT.into(),
         dtype: "f32".into(),
         source_checkpoint: "runs/x/checkpoints/step-00000001".into(),
-        config_hash: cobev_pipeline::checkpoint::fingerprint(&serde_json::to_value(&cfg).unwrap()),
+        config_hash: cobev_pipeline::training::checkpoint::fingerprint(
+            &serde_json::to_value(&cfg).unwrap(),
+        ),
         folded: Vec::new(),
         unfolded_batchnorms: vec!["backbone.img_backbone.bn1".into()],
         camera: None,
@@ -282,7 +284,7 @@ fn bundle_info_parser_never_panics() {
     while budget.more() {
         std::fs::write(dir.path().join(BUNDLE_INFO), mutate(&seed, &mut rng)).unwrap();
         // No weights file: past bundle.json, loading stops at the weights, as an error.
-        if cobev_pipeline::export::load_bundle(dir.path()).is_err() {
+        if cobev_pipeline::deploy::export::load_bundle(dir.path()).is_err() {
             err += 1;
         }
     }

@@ -9,8 +9,8 @@
 use std::io::{Read, Write};
 use std::path::Path;
 
-use cobev_pipeline::import::reader::TorchFile;
-use cobev_pipeline::import::{import, ImportOptions};
+use cobev_pipeline::commands::import::reader::TorchFile;
+use cobev_pipeline::commands::import::{import, ImportOptions};
 use cobev_testkit::fixtures::fixture_path;
 
 use cobev_testkit::fuzz::{Budget, Rng};

@@ -1,4 +1,4 @@
-//! `cobev_pipeline::import` on the PyTorch files of `tests/fixtures/import` (made by
+//! `cobev_pipeline::commands::import` on the PyTorch files of `tests/fixtures/import` (made by
 //! `scripts/make_reference_checkpoint.py` with torch on the CPU; see that folder's README):
 //! a CoBEV Lightning checkpoint is imported, the checkpoint is loaded as `eval --checkpoint`
 //! loads it, and its image backbone (stem..layer2), camera-aware hybrid lifting network and
@@ -13,9 +13,9 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Tensor};
 use cobev_model::config::{BoxConvention, CfsVariant, DetectorConfig, FusionMethod, LiftingMode};
 use cobev_model::vocabulary::Convention;
-use cobev_pipeline::checkpoint;
-use cobev_pipeline::import::reader::TorchFile;
-use cobev_pipeline::import::{import, ImportOptions, ImportReport, Source};
+use cobev_pipeline::commands::import::reader::TorchFile;
+use cobev_pipeline::commands::import::{import, ImportOptions, ImportReport, Source};
+use cobev_pipeline::training::checkpoint;
 use cobev_testkit::fixtures::fixture_path;
 
 use cobev_testkit::fixtures::{f64s, get, load as reference, max_rel_diff as rel_diff};

@@ -20,11 +20,11 @@ use cobev_ops::gradcheck::compare_paths;
 use cobev_ops::parity_cases::op_cases;
 use serde::Serialize;
 
-use crate::clip::grad_norm;
+use crate::bench::step_bench::seeded_batch;
 use crate::config::TrainConfig;
 use crate::device::DeviceSpec;
-use crate::step_bench::seeded_batch;
-use crate::train::TrainModel;
+use crate::training::clip::grad_norm;
+use crate::training::train::TrainModel;
 use crate::Result;
 
 /// Allowed relative difference of an op's f32 value or gradient on a GPU (different summation
@@ -318,7 +318,7 @@ fn time_config(
         tracing::debug!(sum, "forward");
     }
     drop(det);
-    let report = crate::step_bench::bench_train_step(cfg, Some(bs), timed, 1)?;
+    let report = crate::bench::step_bench::bench_train_step(cfg, Some(bs), timed, 1)?;
     let [h, w] = cfg.model.frustum.final_dim;
     Ok(Timing {
         config: path.display().to_string(),

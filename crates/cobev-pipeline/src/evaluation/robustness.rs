@@ -14,8 +14,8 @@ use cobev_eval::EvalConfig;
 use serde::Serialize;
 
 use crate::error::{PipelineError, Result};
-use crate::evaluation::{evaluate, headline_table};
-use crate::inference::{run_inference, InferOptions, Predictor};
+use crate::evaluation::inference::{run_inference, InferOptions, Predictor};
+use crate::evaluation::protocol::{evaluate, headline_table};
 
 /// One row of the table.
 #[derive(Debug, Clone, PartialEq, Serialize)]

@@ -7,10 +7,10 @@ use std::path::{Path, PathBuf};
 use cobev_viz::{LinePlot, Series};
 use serde::Serialize;
 
+use crate::commands::run::eval_checkpoint;
 use crate::config::TrainConfig;
 use crate::error::{PipelineError, Result};
-use crate::evaluation::headline_ap;
-use crate::run::eval_checkpoint;
+use crate::evaluation::protocol::headline_ap;
 use crate::split_evaluation::EvalRun;
 
 /// One checkpoint's headline APs.

@@ -87,9 +87,9 @@ mod tests {
     use candle_core::{Device, Module};
 
     fn rand(shape: &[usize], seed: u64, lo: f64, hi: f64) -> Tensor {
-        let mut rng = crate::init::var_rng(seed, "t");
+        let mut rng = crate::training::init::var_rng(seed, "t");
         let n: usize = shape.iter().product();
-        let v = crate::init::init_values(
+        let v = crate::training::init::init_values(
             &candle_nn::Init::Uniform { lo, up: hi },
             &candle_core::Shape::from(n),
             &mut rng,

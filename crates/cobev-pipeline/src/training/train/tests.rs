@@ -10,7 +10,7 @@ use cobev_data::augmentation::params::{aug_rng, RngStream};
 use rand::{Rng, SeedableRng};
 
 use super::*;
-use crate::init::seeded_var_builder;
+use crate::training::init::seeded_var_builder;
 
 struct Mlp {
     l1: Linear,

@@ -14,7 +14,7 @@
 //!
 //! **Folding.** Every BatchNorm that directly follows a 2-D convolution (or transposed
 //! convolution) in the image backbone, the image neck, the lifting network, the BEV encoder and
-//! the head is folded ([`crate::bn_fold`]): the convolution gets `W·s` and the bias
+//! the head is folded ([`crate::deploy::bn_fold`]): the convolution gets `W·s` and the bias
 //! `(b − μ)·s + β`. The 3-D fusion encoders keep their BatchNorms (their modules do not expose
 //! the layers), as does the BatchNorm1d on the camera vector (no convolution before it); both
 //! are listed in `bundle.json`.
@@ -41,9 +41,9 @@ use cobev_model::lifting::lifting_geometry::LiftingCamera;
 use cobev_model::nn::{BatchNorm, Conv2d};
 use serde::{Deserialize, Serialize};
 
-use crate::bn_fold::{fold_conv_bn, BnParams};
-use crate::checkpoint::{self, load_tensors, varmap_tensors};
+use crate::deploy::bn_fold::{fold_conv_bn, BnParams};
 use crate::error::{PipelineError, Result};
+use crate::training::checkpoint::{self, load_tensors, varmap_tensors};
 
 pub const BUNDLE_FORMAT: &str = "cobev-bundle/1";
 pub const BUNDLE_INFO: &str = "bundle.json";
@@ -434,7 +434,7 @@ pub fn load_bundle(dir: &Path) -> Result<Bundle> {
         if p.conv_bias {
             full.insert(bias_key, Tensor::zeros(c, DType::F32, &Device::Cpu)?);
         }
-        let id = crate::bn_fold::identity_bn(c, p.eps, DType::F32)?;
+        let id = crate::deploy::bn_fold::identity_bn(c, p.eps, DType::F32)?;
         let [w, bb, m, v] = bn_keys(&p.bn);
         if model_names.contains(&w) {
             full.insert(w, id.gamma.expect("identity has γ"));
@@ -569,7 +569,7 @@ pub fn infer_images(
     calib: Option<&CameraCalib>,
     out: &Path,
 ) -> Result<Vec<InferredImage>> {
-    use crate::inference::{InferFrame, Predictor};
+    use crate::evaluation::inference::{InferFrame, Predictor};
     use cobev_data::augmentation::perturb::CameraPerturbation;
     // Outputs are named by the image's file stem: two inputs with one stem would overwrite
     // each other's results.
@@ -673,8 +673,8 @@ pub fn infer_images(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::checkpoint::{CheckpointState, FORMAT};
     use crate::testutil::{open, write_dair};
+    use crate::training::checkpoint::{CheckpointState, FORMAT};
 
     pub(crate) fn tiny() -> DetectorConfig {
         let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/tiny.json");
@@ -685,7 +685,7 @@ mod tests {
     /// saved as a weights-only checkpoint.
     fn checkpoint_with_stats(dir: &Path, cfg: &DetectorConfig) -> PathBuf {
         let (vm, _det) = crate::model::build(cfg, 3).unwrap();
-        let mut rng = crate::init::var_rng(9, "bn");
+        let mut rng = crate::training::init::var_rng(9, "bn");
         for (name, var) in vm.data().lock().unwrap().iter() {
             let (lo, up) = if name.ends_with("running_var") {
                 (0.5, 2.0)
@@ -696,7 +696,7 @@ mod tests {
             } else {
                 continue;
             };
-            let v = crate::init::init_values(
+            let v = crate::training::init::init_values(
                 &candle_nn::Init::Uniform { lo, up },
                 var.shape(),
                 &mut rng,
@@ -759,10 +759,10 @@ mod tests {
 
         // Same frames through the checkpoint and the bundle.
         let (_vm, det, _) = crate::model::from_checkpoint(&ck, &cfg).unwrap();
-        let frames: Vec<crate::inference::InferFrame> = (0..1)
+        let frames: Vec<crate::evaluation::inference::InferFrame> = (0..1)
             .map(|i| {
                 let s = ds.load(i).unwrap();
-                crate::inference::InferFrame {
+                crate::evaluation::inference::InferFrame {
                     index: i,
                     original_calib: s.calib.clone(),
                     perturbation: cobev_data::augmentation::perturb::CameraPerturbation::IDENTITY,

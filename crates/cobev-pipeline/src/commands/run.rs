@@ -7,24 +7,24 @@ use std::sync::Arc;
 
 use cobev_eval::binned::{ApSelect, BinSpec};
 
-use crate::analysis::{analyze_run, camera_heights, write_analysis, AnalysisRun};
 use crate::config::TrainConfig;
 use crate::error::{PipelineError, Result};
-use crate::inference::{run_inference, InferOptions};
+use crate::evaluation::analysis::{analyze_run, camera_heights, write_analysis, AnalysisRun};
+use crate::evaluation::inference::{run_inference, InferOptions};
+use crate::evaluation::robustness::{sweep, SweepOptions, SweepResult};
 use crate::model::{build, from_checkpoint, DetectorPredictor, DetectorTrainee, SampleLoader};
-use crate::robustness::{sweep, SweepOptions, SweepResult};
 use crate::setup::{
     check_files, configure_threads, eval_config, open_split, run_spec, Lidar, TrainRun,
     TrainingSetup,
 };
 use crate::split_evaluation::{evaluate_split, validate_detector, EvalOutcome, EvalRun};
-use crate::train::{train, RunSummary};
+use crate::training::train::{train, RunSummary};
 
 /// `cobev train`: trains the detector of `cfg` (see the `train` module for the loop).
 pub fn train_config(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
     if cfg.teacher.is_some() {
         // A distillation teacher (LiDAR branch + fuser around the detector).
-        return crate::distill::train_teacher(cfg, run);
+        return crate::commands::distill::train_teacher(cfg, run);
     }
     if cfg.distill.is_some() {
         tracing::warn!(
@@ -61,7 +61,7 @@ pub fn train_config(cfg: &TrainConfig, run: &TrainRun) -> Result<RunSummary> {
 pub fn eval_checkpoint(cfg: &TrainConfig, ckpt: &Path, run: &EvalRun) -> Result<EvalOutcome> {
     if cfg.teacher.is_some() {
         // A distillation teacher's checkpoint (it also reads the frames' LiDAR).
-        return crate::distill::eval_teacher_checkpoint(cfg, ckpt, run);
+        return crate::commands::distill::eval_teacher_checkpoint(cfg, ckpt, run);
     }
     configure_threads(cfg.threads);
     let (_vm, det, state) = from_checkpoint(ckpt, &cfg.model)?;
@@ -87,13 +87,13 @@ pub fn ceiling(
     model: Option<&cobev_model::config::DetectorConfig>,
     snap_bev: bool,
     run: &EvalRun,
-) -> Result<(EvalOutcome, crate::ceiling::CeilingCounts)> {
+) -> Result<(EvalOutcome, crate::commands::ceiling::CeilingCounts)> {
     configure_threads(cfg.threads);
     let model = model.unwrap_or(&cfg.model);
     let ds = open_split(cfg, &run.split)?;
     check_files(&ds)?;
     let eval_cfg = eval_config(cfg)?;
-    let oracle = crate::ceiling::GeometricOracle::new(
+    let oracle = crate::commands::ceiling::GeometricOracle::new(
         model,
         ds.options().classes.clone(),
         eval_cfg.protocol,
@@ -111,7 +111,7 @@ pub fn recalibrate_bn(
     batches: usize,
     seed: u64,
 ) -> Result<usize> {
-    use crate::train::BatchLoader;
+    use crate::training::train::BatchLoader;
     let ds = Arc::new(cfg.data.train.open()?);
     let b = cfg.train.batch_size.min(ds.len()).max(1);
     let available = ds.len().div_ceil(b);
@@ -122,8 +122,8 @@ pub fn recalibrate_bn(
         )));
     }
     let loader = SampleLoader::new(Arc::clone(&ds), cfg.augmentation, cfg.model.clone());
-    let order = crate::loader::epoch_order(ds.len(), seed ^ 0xB4, 0, true);
-    let eseed = crate::loader::epoch_seed(seed ^ 0xB4, 0);
+    let order = crate::training::loader::epoch_order(ds.len(), seed ^ 0xB4, 0, true);
+    let eseed = crate::training::loader::epoch_seed(seed ^ 0xB4, 0);
     let chunks: Vec<Vec<usize>> = order.chunks(b).take(batches).map(|c| c.to_vec()).collect();
     let n = det.recalibrate_batch_norm(chunks.iter().map(|c| {
         loader
@@ -206,7 +206,7 @@ pub fn analyze_errors_checkpoint(
         .unwrap_or_else(|| ApSelect::headline(&eval_cfg));
     let frames = checkpoint_frames(inp, split, eval_cfg.protocol, limit, progress)?;
     let report = cobev_eval::error_analysis::error_analysis(&frames, &eval_cfg, spec, &sel)?;
-    let written = crate::analysis::write_error_analysis(&report, out_dir)?;
+    let written = crate::evaluation::analysis::write_error_analysis(&report, out_dir)?;
     Ok((report, written))
 }
 

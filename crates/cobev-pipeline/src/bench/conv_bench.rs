@@ -171,7 +171,7 @@ impl Net {
 /// random 864×1536 image from the DAIR-like camera ([`CameraCalib::dair_like`]).
 fn paper_detector() -> Result<(Detector, Batch, VarMap)> {
     let cfg = DetectorConfig::from_json(
-        include_str!("../../../configs/dair_r50_128x128.json"),
+        include_str!("../../../../configs/dair_r50_128x128.json"),
         std::path::Path::new("configs/dair_r50_128x128.json"),
     )?;
     let vars = VarMap::new();

@@ -21,8 +21,8 @@ use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{PipelineError, Result};
-use crate::init::fnv1a64;
-use crate::optim::{AdamW, AdamWState};
+use crate::training::init::fnv1a64;
+use crate::training::optim::{AdamW, AdamWState};
 
 pub const FORMAT: &str = "cobev-checkpoint/1";
 pub const MODEL_FILE: &str = "model.safetensors";
@@ -590,7 +590,7 @@ pub fn clean_temporaries(run_dir: &Path) -> Result<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::optim::AdamWConfig;
+    use crate::training::optim::AdamWConfig;
     use candle_core::DType;
     use candle_nn::Init;
     use std::cell::Cell;
@@ -601,7 +601,7 @@ mod tests {
 
     fn model(seed: u64) -> VarMap {
         let vm = VarMap::new();
-        let vb = crate::init::seeded_var_builder(&vm, seed, DType::F32, &Device::Cpu);
+        let vb = crate::training::init::seeded_var_builder(&vm, seed, DType::F32, &Device::Cpu);
         vb.get_with_hints(
             (3, 4),
             "l1.weight",
@@ -792,7 +792,7 @@ mod tests {
         let ck = dir.path().join("ck");
         save(&ck, &model(0), None, &state(&serde_json::json!({}))).unwrap();
         let vm = VarMap::new();
-        let vb = crate::init::seeded_var_builder(&vm, 0, DType::F32, &Device::Cpu);
+        let vb = crate::training::init::seeded_var_builder(&vm, 0, DType::F32, &Device::Cpu);
         vb.get_with_hints((3, 5), "l1.weight", Init::Const(9.0))
             .unwrap();
         vb.get_with_hints(2, "other", Init::Const(9.0)).unwrap();

@@ -14,11 +14,11 @@ use serde::Serialize;
 
 use cobev_ops::conv2d::bench::median;
 
-use crate::clip::{clip_grad_norm, grad_norm};
 use crate::config::TrainConfig;
 use crate::model::{build, DetectorTrainee, SampleLoader};
-use crate::optim::AdamW;
-use crate::train::{BatchLoader, TrainModel};
+use crate::training::clip::{clip_grad_norm, grad_norm};
+use crate::training::optim::AdamW;
+use crate::training::train::{BatchLoader, TrainModel};
 use crate::{PipelineError, Result};
 
 /// One timed step.
@@ -104,7 +104,7 @@ pub(crate) fn seeded_batch(
     let (varmap, det) = build(&cfg.model, seed)?;
     crate::model::check_training_memory(&cfg.model, &varmap, bs)?;
     let loader = SampleLoader::new(Arc::clone(&ds), cfg.augmentation, cfg.model.clone());
-    let seed0 = crate::loader::epoch_seed(seed, 0);
+    let seed0 = crate::training::loader::epoch_seed(seed, 0);
     if cfg.model.lifting.camera_norm == cobev_model::config::CameraNorm::Frozen {
         // A few samples suffice: the statistics change the values, not the work.
         loader.set_camera_norm_stats(&varmap, ds.len().min(32), seed0)?;

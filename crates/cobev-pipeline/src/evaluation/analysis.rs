@@ -137,7 +137,7 @@ pub fn write_error_analysis(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::inference::{run_inference, InferOptions};
+    use crate::evaluation::inference::{run_inference, InferOptions};
     use crate::testutil::{open, write_dair, Oracle};
     use cobev_data::augmentation::perturb::{PerturbConfig, PerturbFactors};
 

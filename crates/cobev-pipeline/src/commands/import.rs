@@ -36,8 +36,8 @@ use cobev_model::detector::Detector;
 use cobev_model::param_count::shape_only;
 use serde::Serialize;
 
-use crate::checkpoint::{self, CheckpointState};
 use crate::error::{PipelineError, Result};
+use crate::training::checkpoint::{self, CheckpointState};
 use derive::{Hparams, Mapped};
 use reader::TorchFile;
 
@@ -286,8 +286,12 @@ pub fn import(input: &Path, opts: &ImportOptions, out: &Path) -> Result<ImportRe
         // Seeded initialisation of everything, then the backbone from the file. (Not
         // `model::build`: no forward pass runs here, so its activation-memory check does not
         // apply.)
-        let vb =
-            crate::init::seeded_var_builder(&vm, opts.seed, DType::F32, &candle_core::Device::Cpu);
+        let vb = crate::training::init::seeded_var_builder(
+            &vm,
+            opts.seed,
+            DType::F32,
+            &candle_core::Device::Cpu,
+        );
         Detector::new(cfg.clone(), vb)?;
         let data = vm.data().lock().unwrap_or_else(|p| p.into_inner());
         for (name, var) in data.iter() {

@@ -6,8 +6,8 @@
 //! Reproducibility: with the same seed, config and thread count, two runs produce the same loss
 //! trace bit for bit, and a run resumed from any checkpoint continues the trace of the run that
 //! wrote it. Everything random is a function of (seed, epoch, sample, step): the weights
-//! (`init::seeded_var_builder`), the order ([`crate::loader::epoch_order`]), the augmentation
-//! ([`crate::loader::epoch_seed`]) and whatever the model draws in
+//! (`init::seeded_var_builder`), the order ([`crate::training::loader::epoch_order`]), the augmentation
+//! ([`crate::training::loader::epoch_seed`]) and whatever the model draws in
 //! [`TrainModel::begin_step`]. What is not a function of those, the parameters, the BatchNorm
 //! statistics and the optimizer moments, is in the checkpoint.
 
@@ -21,13 +21,15 @@ use candle_nn::VarMap;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
-use crate::checkpoint::{self, CheckpointState, CHECKPOINT_DIR};
-use crate::clip::clip_grad_norm;
 use crate::error::{PipelineError, Result};
-use crate::loader::{batches, epoch_order, epoch_seed, Prefetcher};
-use crate::metrics::{plot_loss_curve, read_log, MetricsLog, Record, TrainRecord, ValRecord};
-use crate::optim::{AdamW, AdamWConfig};
-use crate::schedule::{scaled_lr, MultiStepLr, REFERENCE_LR_PER_IMAGE};
+use crate::training::checkpoint::{self, CheckpointState, CHECKPOINT_DIR};
+use crate::training::clip::clip_grad_norm;
+use crate::training::loader::{batches, epoch_order, epoch_seed, Prefetcher};
+use crate::training::metrics::{
+    plot_loss_curve, read_log, MetricsLog, Record, TrainRecord, ValRecord,
+};
+use crate::training::optim::{AdamW, AdamWConfig};
+use crate::training::schedule::{scaled_lr, MultiStepLr, REFERENCE_LR_PER_IMAGE};
 
 /// The losses of one forward pass: the total that is back-propagated and its named parts (for
 /// the log).
@@ -47,7 +49,7 @@ pub trait TrainModel {
     /// The variables the optimizer updates (default: every variable but the BatchNorm
     /// statistics).
     fn trainable_vars(&self, varmap: &VarMap) -> Vec<(String, candle_core::Var)> {
-        crate::optim::trainable_vars(varmap)
+        crate::training::optim::trainable_vars(varmap)
     }
 }
 
@@ -532,7 +534,7 @@ where
             let mut grads = out_losses.total.backward()?;
             let grad_norm = match opts.grad_clip_norm {
                 Some(c) => clip_grad_norm(&mut grads, vars.iter(), c)?,
-                None => crate::clip::grad_norm(&grads, vars.iter())?,
+                None => crate::training::clip::grad_norm(&grads, vars.iter())?,
             };
             if !grad_norm.is_finite() {
                 bar.abandon();

@@ -25,7 +25,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 
 use crate::error::{PipelineError, Result};
-use crate::loader::{batches, Prefetcher};
+use crate::training::loader::{batches, Prefetcher};
 
 /// One frame handed to a [`Predictor`].
 #[derive(Debug, Clone)]
@@ -271,7 +271,7 @@ pub fn pred_path(dir: &Path, id: &str) -> PathBuf {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::evaluation::{evaluate, headline_ap};
+    use crate::evaluation::protocol::{evaluate, headline_ap};
     use crate::testutil::{open, write_dair, Oracle};
     use cobev_eval::EvalConfig;
 

@@ -31,7 +31,7 @@ use cobev_model::lifting::frustum::Frustum;
 use cobev_model::lifting::lifting_geometry::{LiftingCamera, LiftingTransform};
 
 use crate::error::{PipelineError, Result};
-use crate::inference::{InferFrame, Predictor};
+use crate::evaluation::inference::{InferFrame, Predictor};
 use crate::model::kitti_export;
 
 /// Why a ground-truth box could not be represented (counted over a run).

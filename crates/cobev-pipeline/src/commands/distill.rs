@@ -42,11 +42,9 @@ use cobev_model::param_count::shape_only;
 use rayon::prelude::*;
 use serde_json::json;
 
-use crate::checkpoint::{self, CheckpointState, ADAPTER_PREFIX};
 use crate::config::TrainConfig;
 use crate::error::{PipelineError, Result};
-use crate::inference::{InferFrame, Predictor};
-use crate::init::seeded_var_builder;
+use crate::evaluation::inference::{InferFrame, Predictor};
 use crate::model::{build, loss_parts, DetectorPredictor, DetectorTrainee, SampleLoader};
 use crate::setup::{
     configure_threads, eval_config, run_spec, with_points, Lidar, TrainRun, TrainingSetup,
@@ -54,7 +52,9 @@ use crate::setup::{
 use crate::split_evaluation::{
     evaluate_split, validate_detector, validate_with, EvalOutcome, EvalRun,
 };
-use crate::train::{train, BatchLoader, Losses, RunSummary, TrainModel};
+use crate::training::checkpoint::{self, CheckpointState, ADAPTER_PREFIX};
+use crate::training::init::seeded_var_builder;
+use crate::training::train::{train, BatchLoader, Losses, RunSummary, TrainModel};
 
 /// The key of the teacher section inside a teacher checkpoint's model config.
 pub const TEACHER_KEY: &str = "teacher";
