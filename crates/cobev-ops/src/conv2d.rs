@@ -22,17 +22,14 @@ pub mod bench;
 mod geom;
 mod im2col;
 mod kernels;
+mod op;
 pub mod scratch;
 
-use crate::kernel::storage_slice;
-use candle_core::backend::BackendStorage;
-use candle_core::{
-    bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType,
-};
+use candle_core::{bail, DType, Result, Tensor};
 #[doc(hidden)]
 pub use kernels::set_tile_pixels_override;
 use kernels::Geom;
-use scratch::Float;
+use op::{ConvKind, ConvOp, Forward, Transposed};
 use std::sync::atomic::{AtomicU8, Ordering};
 
 /// Stride, zero padding, dilation (each `[along H, along W]`) and groups of a convolution.
@@ -278,15 +275,29 @@ pub fn conv2d_with(
     bias: Option<&Tensor>,
     p: &Conv2dParams,
 ) -> Result<Tensor> {
+    route(backend, x, w, bias, p, conv2d_fast, conv2d_candle)
+}
+
+/// The backend choice both directions share: under autocast, stock candle in the half type;
+/// else the fast kernels where they handle the tensors, stock candle where not.
+fn route<P>(
+    backend: ConvBackend,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    p: &P,
+    fast: fn(&Tensor, &Tensor, Option<&Tensor>, &P) -> Result<Tensor>,
+    candle: fn(&Tensor, &Tensor, Option<&Tensor>, &P) -> Result<Tensor>,
+) -> Result<Tensor> {
     if let Some(half) = crate::autocast::half_for(x) {
         let bias = bias.map(|b| b.to_dtype(half)).transpose()?;
-        let y = conv2d_candle(&x.to_dtype(half)?, &w.to_dtype(half)?, bias.as_ref(), p)?;
+        let y = candle(&x.to_dtype(half)?, &w.to_dtype(half)?, bias.as_ref(), p)?;
         return y.to_dtype(DType::F32);
     }
     if backend == ConvBackend::Fast && kernels_handle(x, w) {
-        conv2d_fast(x, w, bias, p)
+        fast(x, w, bias, p)
     } else {
-        conv2d_candle(x, w, bias, p)
+        candle(x, w, bias, p)
     }
 }
 
@@ -311,19 +322,36 @@ pub fn conv2d_fast(
     bias: Option<&Tensor>,
     p: &Conv2dParams,
 ) -> Result<Tensor> {
+    require_fast("conv2d_fast", x, w)?;
+    let geom = p.geom(x.dims(), w.dims())?;
+    apply_fast::<Forward>(geom, geom.o, x, w, bias)
+}
+
+fn require_fast(name: &str, x: &Tensor, w: &Tensor) -> Result<()> {
     if !fast_path_supported(x, w) {
         bail!(
-            "conv2d_fast needs CPU f32/f64 tensors of one dtype, got {:?} {:?} / {:?} {:?}",
+            "{name} needs CPU f32/f64 tensors of one dtype, got {:?} {:?} / {:?} {:?}",
             x.device().location(),
             x.dtype(),
             w.device().location(),
             w.dtype()
         );
     }
-    let geom = p.geom(x.dims(), w.dims())?;
-    check_bias(bias, geom.o, x)?;
+    Ok(())
+}
+
+/// Applies the custom op of kind `K` (a bias of `bias_len` channels, if any), operands made
+/// contiguous.
+fn apply_fast<K: ConvKind>(
+    geom: Geom,
+    bias_len: usize,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+) -> Result<Tensor> {
+    check_bias(bias, bias_len, x)?;
     let (x, w) = (x.contiguous()?, w.contiguous()?);
-    let op = Conv2dOp(geom);
+    let op = ConvOp::<K>::new(geom);
     match bias {
         None => x.apply_op2(&w, op),
         Some(b) => x.apply_op3(&w, &b.contiguous()?, op),
@@ -431,16 +459,15 @@ pub fn conv_transpose2d_with(
     bias: Option<&Tensor>,
     p: &ConvTranspose2dParams,
 ) -> Result<Tensor> {
-    if let Some(half) = crate::autocast::half_for(x) {
-        let bias = bias.map(|b| b.to_dtype(half)).transpose()?;
-        let y = conv_transpose2d_candle(&x.to_dtype(half)?, &w.to_dtype(half)?, bias.as_ref(), p)?;
-        return y.to_dtype(DType::F32);
-    }
-    if backend == ConvBackend::Fast && kernels_handle(x, w) {
-        conv_transpose2d_fast(x, w, bias, p)
-    } else {
-        conv_transpose2d_candle(x, w, bias, p)
-    }
+    route(
+        backend,
+        x,
+        w,
+        bias,
+        p,
+        conv_transpose2d_fast,
+        conv_transpose2d_candle,
+    )
 }
 
 /// The fast transposed conv: the grad-input kernel of the adjoint conv (for SECONDFPN's k = s
@@ -451,17 +478,9 @@ pub fn conv_transpose2d_fast(
     bias: Option<&Tensor>,
     p: &ConvTranspose2dParams,
 ) -> Result<Tensor> {
-    if !fast_path_supported(x, w) {
-        bail!("conv_transpose2d_fast needs CPU f32/f64 tensors of one dtype");
-    }
+    require_fast("conv_transpose2d_fast", x, w)?;
     let geom = p.geom(x.dims(), w.dims())?;
-    check_bias(bias, geom.c, x)?;
-    let (x, w) = (x.contiguous()?, w.contiguous()?);
-    let op = ConvTranspose2dOp(geom);
-    match bias {
-        None => x.apply_op2(&w, op),
-        Some(b) => x.apply_op3(&w, &b.contiguous()?, op),
-    }
+    apply_fast::<Transposed>(geom, geom.c, x, w, bias)
 }
 
 /// Stock candle's conv_transpose2d (one padding, output padding, stride and dilation for both
@@ -506,318 +525,5 @@ pub fn conv_transpose2d_candle(
     match bias {
         None => Ok(y),
         Some(b) => y.broadcast_add(&b.reshape((1, geom.c, 1, 1))?),
-    }
-}
-
-// ---------------------------------------------------------------------------------------------
-// Custom ops. The forward ops record their backward; the backward passes are themselves custom
-// ops applied without a backward (candle has no second-order gradients anyway). The wrappers
-// make every operand contiguous.
-
-/// Runs `f` with the operands' element type (f32 or f64).
-macro_rules! dispatch {
-    ($s:expr, $name:expr, |$t:ident| $body:expr) => {
-        match $s {
-            CpuStorage::F32(_) => {
-                type $t = f32;
-                $body
-            }
-            CpuStorage::F64(_) => {
-                type $t = f64;
-                $body
-            }
-            other => bail!("{}: unsupported dtype {:?}", $name, other.dtype()),
-        }
-    };
-}
-
-fn storage<T: WithDType>(v: Vec<T>) -> CpuStorage {
-    T::to_cpu_storage_owned(v)
-}
-
-fn in_shape(g: &Geom) -> Shape {
-    Shape::from((g.n, g.c, g.h, g.w))
-}
-fn out_shape(g: &Geom) -> Shape {
-    Shape::from((g.n, g.o, g.oh, g.ow))
-}
-fn weight_shape(g: &Geom) -> Shape {
-    Shape::from((g.o, g.c / g.groups, g.kh, g.kw))
-}
-
-/// Per-channel sum of `[N, C, H, W]` (the bias gradient), over the last axis first (candle's
-/// reductions over a non-last axis are slow).
-fn channel_sum(t: &Tensor) -> Result<Tensor> {
-    let (n, c, h, w) = t.dims4()?;
-    t.contiguous()?.reshape((n, c, h * w))?.sum(2)?.sum(0)
-}
-
-/// Adds `bias[c]` to every pixel of channel `c` of an `[N, C, P]` buffer.
-fn add_channel_bias<T: Float>(y: &mut [T], bias: &[T], pixels: usize) {
-    use rayon::prelude::*;
-    if pixels == 0 {
-        return;
-    }
-    y.par_chunks_mut(pixels)
-        .enumerate()
-        .for_each(|(i, row)| row.iter_mut().for_each(|v| *v += bias[i % bias.len()]));
-}
-
-/// `y = conv(x, w) (+ b)`.
-struct Conv2dOp(Geom);
-
-impl Conv2dOp {
-    fn run<T: Float + WithDType>(
-        &self,
-        x: (&CpuStorage, &Layout),
-        w: (&CpuStorage, &Layout),
-        b: Option<(&CpuStorage, &Layout)>,
-    ) -> Result<(CpuStorage, Shape)> {
-        let bias = b
-            .map(|(s, l)| storage_slice::<T>(s, l, "conv: operand"))
-            .transpose()?;
-        let y = kernels::forward(
-            &self.0,
-            storage_slice::<T>(x.0, x.1, "conv: operand")?,
-            storage_slice::<T>(w.0, w.1, "conv: operand")?,
-            bias,
-        )?;
-        Ok((storage(y), out_shape(&self.0)))
-    }
-
-    /// Gradients of x and w (each only if that operand is in the graph).
-    fn grads(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let grad = grad.contiguous()?;
-        let dx = x
-            .track_op()
-            .then(|| grad.apply_op2_no_bwd(w, &Conv2dGradInput(self.0)))
-            .transpose()?;
-        let dw = w
-            .track_op()
-            .then(|| x.apply_op2_no_bwd(&grad, &Conv2dGradWeight(self.0)))
-            .transpose()?;
-        Ok((dx, dw))
-    }
-}
-
-impl CustomOp2 for Conv2dOp {
-    fn name(&self) -> &'static str {
-        "cobev-conv2d"
-    }
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        dispatch!(s1, CustomOp2::name(self), |T| self.run::<T>(
-            (s1, l1),
-            (s2, l2),
-            None
-        ))
-    }
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        self.grads(x, w, grad)
-    }
-}
-
-impl CustomOp3 for Conv2dOp {
-    fn name(&self) -> &'static str {
-        "cobev-conv2d-bias"
-    }
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        dispatch!(s1, CustomOp3::name(self), |T| self.run::<T>(
-            (s1, l1),
-            (s2, l2),
-            Some((s3, l3))
-        ))
-    }
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        b: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (dx, dw) = self.grads(x, w, grad)?;
-        let db = b.track_op().then(|| channel_sum(grad)).transpose()?;
-        Ok((dx, dw, db))
-    }
-}
-
-/// `(dy, w) ↦ dx` of [`Conv2dOp`]; also the forward of [`ConvTranspose2dOp`].
-struct Conv2dGradInput(Geom);
-
-impl CustomOp2 for Conv2dGradInput {
-    fn name(&self) -> &'static str {
-        "cobev-conv2d-grad-input"
-    }
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        dispatch!(s1, self.name(), |T| {
-            let dx = kernels::grad_input(
-                &self.0,
-                storage_slice::<T>(s1, l1, "conv: operand")?,
-                storage_slice::<T>(s2, l2, "conv: operand")?,
-            )?;
-            Ok((storage(dx), in_shape(&self.0)))
-        })
-    }
-}
-
-/// `(x, dy) ↦ dw` of [`Conv2dOp`].
-struct Conv2dGradWeight(Geom);
-
-impl CustomOp2 for Conv2dGradWeight {
-    fn name(&self) -> &'static str {
-        "cobev-conv2d-grad-weight"
-    }
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        dispatch!(s1, self.name(), |T| {
-            let dw = kernels::grad_weight(
-                &self.0,
-                storage_slice::<T>(s1, l1, "conv: operand")?,
-                storage_slice::<T>(s2, l2, "conv: operand")?,
-            );
-            Ok((storage(dw), weight_shape(&self.0)))
-        })
-    }
-}
-
-/// `y = conv_transpose(x, w) (+ b)`, held as the geometry of the adjoint conv (whose output is
-/// `x` and whose input is `y`).
-struct ConvTranspose2dOp(Geom);
-
-impl ConvTranspose2dOp {
-    fn run<T: Float + WithDType>(
-        &self,
-        x: (&CpuStorage, &Layout),
-        w: (&CpuStorage, &Layout),
-        b: Option<(&CpuStorage, &Layout)>,
-    ) -> Result<(CpuStorage, Shape)> {
-        let mut y = kernels::grad_input(
-            &self.0,
-            storage_slice::<T>(x.0, x.1, "conv: operand")?,
-            storage_slice::<T>(w.0, w.1, "conv: operand")?,
-        )?;
-        if let Some((s, l)) = b {
-            add_channel_bias(
-                &mut y,
-                storage_slice::<T>(s, l, "conv: operand")?,
-                self.0.h * self.0.w,
-            );
-        }
-        Ok((storage(y), in_shape(&self.0)))
-    }
-
-    fn grads(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let grad = grad.contiguous()?;
-        let dx = x
-            .track_op()
-            .then(|| grad.apply_op2_no_bwd(w, &Conv2dOp(self.0)))
-            .transpose()?;
-        let dw = w
-            .track_op()
-            .then(|| grad.apply_op2_no_bwd(x, &Conv2dGradWeight(self.0)))
-            .transpose()?;
-        Ok((dx, dw))
-    }
-}
-
-impl CustomOp2 for ConvTranspose2dOp {
-    fn name(&self) -> &'static str {
-        "cobev-conv-transpose2d"
-    }
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        dispatch!(s1, CustomOp2::name(self), |T| self.run::<T>(
-            (s1, l1),
-            (s2, l2),
-            None
-        ))
-    }
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        self.grads(x, w, grad)
-    }
-}
-
-impl CustomOp3 for ConvTranspose2dOp {
-    fn name(&self) -> &'static str {
-        "cobev-conv-transpose2d-bias"
-    }
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        dispatch!(s1, CustomOp3::name(self), |T| self.run::<T>(
-            (s1, l1),
-            (s2, l2),
-            Some((s3, l3))
-        ))
-    }
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        b: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (dx, dw) = self.grads(x, w, grad)?;
-        let db = b.track_op().then(|| channel_sum(grad)).transpose()?;
-        Ok((dx, dw, db))
     }
 }
