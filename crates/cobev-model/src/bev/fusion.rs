@@ -10,6 +10,8 @@
 //! | `Ca3d` | [`ChannelFusion`] (`ChannelFusion`, `channel`) | one weight per channel from the 3-D average pool |
 //! | `Sa3d` | [`SpatialFusion`] (no released module) | one weight per voxel from a CBAM spatial gate |
 //! | `VisFuser` | [`VisFuser`] (`VisFuser`, the released default) | one weight per voxel from a small conv net |
+//! | `Cbam2d` | [`Cbam2dFuser`] (no released module) | each volume reduced to BEV, then 2-D CBAM on the two maps ([`crate::bev::fusion_2d`]) |
+//! | `Aff` | [`AffFuser`] (no released module) | each volume reduced to BEV, then 2-D attentional feature fusion |
 //!
 //! `Sa3d`: the paper's "Spatial Attention₃D" row has no module in the released code (the notes
 //! guess VisFuser, which exists here on its own). It is built as the spatial counterpart of
@@ -24,6 +26,7 @@ use candle_nn::{Linear, VarBuilder};
 use cobev_ops::relu::relu;
 
 use crate::bev::cfs::{blend, CfsFusion, Encoder3d, SpatialGate3d};
+use crate::bev::fusion_2d::{AffFuser, Cbam2dFuser};
 use crate::bev::volume_reduction::VolumeReduce;
 use crate::config::{FusionConfig, FusionMethod};
 use crate::nn::conv3d::Conv3d;
@@ -205,6 +208,9 @@ pub enum Fusion {
     Ca3d(ChannelFusion),
     Sa3d(SpatialFusion),
     VisFuser(VisFuser),
+    // Boxed: each holds two volume reductions.
+    Cbam2d(Box<Cbam2dFuser>),
+    Aff(Box<AffFuser>),
 }
 
 impl Fusion {
@@ -223,6 +229,8 @@ impl Fusion {
             FusionMethod::Ca3d => Fusion::Ca3d(ChannelFusion::new(channels, vb)?),
             FusionMethod::Sa3d => Fusion::Sa3d(SpatialFusion::new(channels, vb)?),
             FusionMethod::VisFuser => Fusion::VisFuser(VisFuser::new(channels, vb)?),
+            FusionMethod::Cbam2d => Fusion::Cbam2d(Box::new(Cbam2dFuser::new(channels, vb)?)),
+            FusionMethod::Aff => Fusion::Aff(Box::new(AffFuser::new(channels, vb)?)),
         })
     }
 
@@ -235,6 +243,8 @@ impl Fusion {
             Fusion::Ca3d(m) => m.forward_t(depth, height, train),
             Fusion::Sa3d(m) => m.forward_t(depth, height, train),
             Fusion::VisFuser(m) => m.forward_t(depth, height, train),
+            Fusion::Cbam2d(m) => m.forward_t(depth, height, train),
+            Fusion::Aff(m) => m.forward_t(depth, height, train),
         }
     }
 }
@@ -248,6 +258,8 @@ impl CountParams for Fusion {
             Fusion::Ca3d(m) => m.num_params(),
             Fusion::Sa3d(m) => m.num_params(),
             Fusion::VisFuser(m) => m.num_params(),
+            Fusion::Cbam2d(m) => m.num_params(),
+            Fusion::Aff(m) => m.num_params(),
         }
     }
 }

@@ -49,6 +49,11 @@ pub enum FusionMethod {
     Sa3d,
     /// VisFuser, hard-wired in the released `CoBEV` model (`models/cobev.py`).
     VisFuser,
+    /// The paper's 2-D BEV row "CBAM": each volume reduced to BEV, CBAM on the two maps
+    /// (`bev/fusion_2d.rs`; no released module).
+    Cbam2d,
+    /// The paper's 2-D BEV row "Attention Feature Fusion" (AFF), likewise.
+    Aff,
 }
 
 /// Which CFS the detector builds (architecture.md §3, "How the paper's CFS differs").

@@ -111,6 +111,8 @@ fn other_fusers_gradients() {
         FusionMethod::Ca3d,
         FusionMethod::Sa3d,
         FusionMethod::VisFuser,
+        FusionMethod::Cbam2d,
+        FusionMethod::Aff,
     ]
     .into_iter()
     .enumerate()

@@ -219,3 +219,63 @@ fn parameter_counts_at_paper_scale() {
         assert!(count(m, CfsVariant::Paper) > 9_000_000);
     }
 }
+
+/// The 2-D BEV fusers (no released module): counted by hand from their designs at 80 channels
+/// (two volume reductions of 9 680 720 each, plus the attention), and named as the authors'
+/// PyTorch code names them.
+#[test]
+fn bev_2d_fusers_counts_and_names() {
+    let count = |method| {
+        let cfg = FusionConfig {
+            method,
+            ..FusionConfig::default()
+        };
+        let vb = VarBuilder::zeros(DType::F32, &Device::Cpu);
+        Fusion::new(&cfg, 80, vb).unwrap().num_params()
+    };
+    // CBAM on 160 channels, ratio 5: Linear 160→32 (+b), 32→160 (+b), Conv 7×7 2→1, BN(1).
+    let cbam = 160 * 32 + 32 + 32 * 160 + 160 + 2 * 49 + 2;
+    assert_eq!(count(FusionMethod::Cbam2d), 2 * 9_680_720 + cbam);
+    // AFF on 80 channels, ratio 4, twice: 1×1 80→20 (+b), BN(20), 1×1 20→80 (+b), BN(80).
+    let aff = 2 * (80 * 20 + 20 + 2 * 20 + 20 * 80 + 80 + 2 * 80);
+    assert_eq!(count(FusionMethod::Aff), 2 * 9_680_720 + aff);
+
+    for (method, expected) in [
+        (
+            FusionMethod::Cbam2d,
+            &[
+                "img_volume_pp.model.0.conv1.weight",
+                "pts_volume_pp.model.0.conv1.weight",
+                "cbam.ChannelGate.mlp.1.weight",
+                "cbam.ChannelGate.mlp.3.bias",
+                "cbam.SpatialGate.spatial.conv.weight",
+                "cbam.SpatialGate.spatial.bn.running_var",
+            ][..],
+        ),
+        (
+            FusionMethod::Aff,
+            &[
+                "img_volume_pp.model.0.conv1.weight",
+                "aff.local_att.0.weight",
+                "aff.local_att.4.running_mean",
+                "aff.global_att.1.bias",
+                "aff.global_att.5.weight",
+            ][..],
+        ),
+    ] {
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let cfg = FusionConfig {
+            method,
+            ..FusionConfig::default()
+        };
+        Fusion::new(&cfg, 4, vb).unwrap();
+        let names: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
+        for e in expected {
+            assert!(
+                names.iter().any(|n| n == e),
+                "{method:?}: no `{e}` in {names:?}"
+            );
+        }
+    }
+}
