@@ -27,30 +27,9 @@ if [ ! -x "$run/cobev" ]; then
     cp "${COBEV:-${CARGO_TARGET_DIR:-target}/release/cobev}" "$run/cobev"
 fi
 COBEV="$run/cobev"
-python3 - "$src" "$run/train.json" "$DATA" "$@" <<'PY'
-import json, os, sys
-src, dst, data, *patches = sys.argv[1:]
-c = json.load(open(src))
-if isinstance(c["model"], str):
-    c["model"] = json.load(open(os.path.join(os.path.dirname(os.path.abspath(src)), c["model"])))
-data = os.path.abspath(data)
-for split in c["data"].values():
-    if isinstance(split, dict):
-        split["root"] = data
-        split["split_file"] = os.path.join(data, "single-infrastructure-split-data.json")
-for p in patches:
-    key, value = p.split("=", 1)
-    node = c
-    *path, last = key.split(".")
-    for k in path:
-        node = node.setdefault(k, {})
-    v = json.loads(value)
-    if v is None:
-        node.pop(last, None)
-    else:
-        node[last] = v
-json.dump(c, open(dst, "w"), indent=2)
-PY
+sets=()
+for p in "$@"; do sets+=(--set "$p"); done
+scripts/retarget_config.py "$src" "$run/train.json" "$DATA" --inline-model "${sets[@]}"
 start=$(date +%s)
 if [ -d "$run/train/checkpoints" ]; then resume=--resume; else resume=; fi
 "$COBEV" train --config "$run/train.json" --out "$run/train" --quiet $resume ${TRAIN_FLAGS:-} \

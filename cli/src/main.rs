@@ -74,6 +74,8 @@ enum Command {
     ModelInfo(cmd::model_info::Args),
     /// Robustness sweep of a checkpoint under seeded calibration noise (focal, roll, pitch).
     Perturb(cmd::perturb::Args),
+    /// A line plot PNG from a JSON spec of series (curves across several runs).
+    Plot(cmd::plot::Args),
     /// Generate the synthetic roadside dataset in the DAIR-V2X-I native layout.
     Synth(cmd::synth::Args),
     /// Train the detector of a config (checkpoints, metrics log, loss curve; --resume).
@@ -107,6 +109,7 @@ fn main() -> anyhow::Result<()> {
         Command::LearningCurve(a) => cmd::learning_curve::run(a),
         Command::ModelInfo(a) => cmd::model_info::run(a),
         Command::Perturb(a) => cmd::perturb::run(a),
+        Command::Plot(a) => cmd::plot::run(a),
         Command::Synth(a) => cmd::synth::run(a),
         Command::Train(a) => cmd::train::run(a),
     }

@@ -234,4 +234,23 @@ fn commands_never_destroy_or_mix_outputs() {
         ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
     }
     assert_eq!(files(&pd), ["robustness.json", "robustness.txt"]);
+    // A noise-magnitude sweep's point: the σ given is the σ drawn and recorded…
+    let mut args = perturb(&pd);
+    args.extend(["--focal-std".into(), "0.4".into()]);
+    ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(pd.join("robustness.json")).unwrap())
+            .unwrap();
+    assert_eq!(r["noise"]["focal_std"], 0.4, "{}", r["noise"]);
+    assert_eq!(r["noise"]["roll_std_deg"], 1.67);
+    // …and one out of range is refused before the sweep, naming the flag's field.
+    let fresh = t.root.join("perturb-bad");
+    let mut args = perturb(&fresh);
+    args.extend(["--roll-std-deg".into(), "20".into()]);
+    let err = fails(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(
+        err.contains("roll_std_deg") && err.contains("--roll-std-deg"),
+        "{err}"
+    );
+    assert!(files(&fresh).is_empty());
 }

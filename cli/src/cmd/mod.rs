@@ -12,6 +12,7 @@ pub mod inspect;
 pub mod learning_curve;
 pub mod model_info;
 pub mod perturb;
+pub mod plot;
 pub mod synth;
 pub mod train;
 

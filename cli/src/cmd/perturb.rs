@@ -24,6 +24,16 @@ pub struct Args {
     pub roll: bool,
     #[arg(long)]
     pub pitch: bool,
+    /// σ of the focal scale around 1, in [0, 1] [the paper's 0.2]. With --roll-std-deg and
+    /// --pitch-std-deg, a noise-magnitude sweep runs one command per magnitude.
+    #[arg(long)]
+    pub focal_std: Option<f64>,
+    /// σ of the roll around 0°, degrees, in [0, 10] [the paper's 1.67].
+    #[arg(long)]
+    pub roll_std_deg: Option<f64>,
+    /// σ of the pitch around 0°, degrees, in [0, 10] [the paper's 1.67].
+    #[arg(long)]
+    pub pitch_std_deg: Option<f64>,
     /// Independent draws per disturbed row (the table shows their mean).
     #[arg(long, default_value_t = 1)]
     pub trials: usize,
@@ -50,12 +60,23 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     a.device.select()?;
     // Before the sweep, not after it: a refused folder costs nothing.
     cobev_pipeline::outdir::PERTURB.check(&a.out, a.force)?;
+    let paper = PerturbConfig::default();
+    let noise = PerturbConfig {
+        focal_std: a.focal_std.unwrap_or(paper.focal_std),
+        roll_std_deg: a.roll_std_deg.unwrap_or(paper.roll_std_deg),
+        pitch_std_deg: a.pitch_std_deg.unwrap_or(paper.pitch_std_deg),
+        ..paper
+    };
+    // Before the model loads: the field named is the flag's (`focal_std` = --focal-std).
+    noise.validate().map_err(|e| {
+        anyhow::anyhow!("noise magnitude (--focal-std, --roll-std-deg, --pitch-std-deg): {e}")
+    })?;
     let cfg = TrainConfig::from_file(&a.config)?;
     let opts = SweepOptions {
         conditions: conditions(a.focal, a.roll, a.pitch),
         trials: a.trials,
         seed: a.seed,
-        noise: PerturbConfig::default(),
+        noise,
         infer: InferOptions {
             limit: a.limit,
             progress: !a.quiet,

@@ -13,15 +13,18 @@
 //! Lifting modes: `hybrid` builds both branches and the fuser; `depth_only` (BEVDepth-like) and
 //! `height_only` (BEVHeight-like) build only their branch, pool it into full pillars (the
 //! grid's z range as one cell, as those detectors do) and go straight to the BEV encoder — no
-//! fuser, no volume reduction.
+//! fuser, no volume reduction. With `lifting.single_branch_bev = volume_reduction` they pool the
+//! grid's partial pillars and run the hybrid's volume reduction instead (no fuser), so a lifting
+//! ablation goes through the same BEV layers.
 
-use candle_core::{bail, Result, Tensor, Var};
+use candle_core::{bail, ModuleT, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 
 use crate::batch::Batch;
 use crate::bev::bev_encoder::BevEncoder;
 use crate::bev::fusion::Fusion;
 use crate::bev::partial_pillar_pooling::LiftingPlanner;
+use crate::bev::volume_reduction::VolumeReduce;
 use crate::config::{CameraNorm, DetectorConfig, GridConfig, LiftingMode};
 use crate::head::centerpoint_head::{CenterPointHead, HeadOutput};
 use crate::head::decode::{decode, DecodeSpec, Detection};
@@ -80,7 +83,7 @@ pub fn lifting_net_config(cfg: &DetectorConfig) -> DepthHeightNetConfig {
 /// pillars) in the single-branch modes.
 pub fn pooling_grid(cfg: &DetectorConfig) -> GridConfig {
     let mut g = cfg.grid.clone();
-    if cfg.lifting.mode != LiftingMode::Hybrid {
+    if !cfg.reduces_volume() {
         let [z0, z1, _] = g.z_bound;
         g.z_bound = [z0, z1, z1 - z0];
     }
@@ -106,6 +109,8 @@ pub struct Detector {
     pub depth_height_net: DepthHeightNet,
     /// `None` in the single-branch modes.
     pub fuser: Option<Fusion>,
+    /// A single branch's volume reduction (`lifting.single_branch_bev = volume_reduction`).
+    pub single_volume_pp: Option<VolumeReduce>,
     pub bev_encoder: BevEncoder,
     pub head: CenterPointHead,
     pub planner: LiftingPlanner,
@@ -135,6 +140,15 @@ impl Detector {
             )?),
             _ => None,
         };
+        let single_volume_pp = if fuser.is_none() && cfg.reduces_volume() {
+            Some(VolumeReduce::new(
+                c,
+                c,
+                bb.pp("depth_height_feature_fuse").pp("volume_pp"),
+            )?)
+        } else {
+            None
+        };
         let hvb = vb.pp("head");
         let bev_encoder = BevEncoder::new(&cfg.bev_encoder, c, hvb.clone())?;
         let head = CenterPointHead::new(bev_encoder.out_channels(), &cfg.head, hvb)?;
@@ -153,6 +167,7 @@ impl Detector {
             img_neck,
             depth_height_net,
             fuser,
+            single_volume_pp,
             bev_encoder,
             head,
             planner,
@@ -218,10 +233,11 @@ impl Detector {
         let hv = pool(height_prob.clone(), false)?;
         let bev = match (&self.fuser, d, hv) {
             (Some(f), Some(d), Some(hv)) => f.forward_t(&d, &hv, train)?,
-            (None, Some(v), None) | (None, None, Some(v)) => {
+            (None, Some(v), None) | (None, None, Some(v)) => match &self.single_volume_pp {
+                Some(reduce) => reduce.forward_t(&v, train)?,
                 // [B, C, X, Y, 1] → [B, C, Y, X].
-                v.squeeze(4)?.transpose(2, 3)?.contiguous()?
-            }
+                None => v.squeeze(4)?.transpose(2, 3)?.contiguous()?,
+            },
             _ => bail!("detector: lifting outputs do not match the lifting mode"),
         };
         Ok(Lifted {
@@ -343,7 +359,8 @@ impl Detector {
             ),
             (
                 "backbone.depth_height_feature_fuse",
-                self.fuser.as_ref().map_or(0, |f| f.num_params()),
+                self.fuser.as_ref().map_or(0, |f| f.num_params())
+                    + self.single_volume_pp.as_ref().map_or(0, |r| r.num_params()),
             ),
             ("head.trunk", self.bev_encoder.trunk.num_params()),
             ("head.neck", self.bev_encoder.neck.num_params()),
@@ -403,7 +420,11 @@ pub fn module_report(cfg: &DetectorConfig) -> Result<(Vec<ModuleRow>, usize)> {
         ),
         (
             "backbone.depth_height_feature_fuse",
-            format!("fusion: {fusion} + volume reduction"),
+            if cfg.lifting.mode == LiftingMode::Hybrid {
+                format!("fusion: {fusion} + volume reduction")
+            } else {
+                "volume reduction (no fuser: one branch)".into()
+            },
         ),
         (
             "head.trunk",

@@ -80,6 +80,8 @@ impl MemoryEstimate {
         let cells = nx * ny * nz;
         let volumes = match cfg.lifting.mode {
             LiftingMode::Hybrid => 2 + 12,
+            // The volume reduction alone: most of the fuser's share.
+            _ if cfg.reduces_volume() => 1 + 9,
             _ => 1 + 3,
         };
         stages.push(("voxel_volumes_and_fusion", volumes * ctx * cells * BYTES));

@@ -24,7 +24,9 @@ pub mod memory;
 pub use crate::image::backbone::ImageBackboneConfig;
 pub use crate::image::image_norm::{ChannelOrder, ImageConfig};
 pub use crate::image::neck::ImageNeckConfig;
-pub use crate::lifting::camera_aware_hybrid_lifting::{CameraNorm, LiftingConfig, LiftingMode};
+pub use crate::lifting::camera_aware_hybrid_lifting::{
+    CameraNorm, LiftingConfig, LiftingMode, SingleBranchBev,
+};
 
 // ---------------------------------------------------------------------------------------------
 // Enumerations
@@ -600,6 +602,14 @@ impl Default for DetectorConfig {
 }
 
 impl DetectorConfig {
+    /// Whether the pooled volume goes through a volume reduction: the hybrid's fuser, or a
+    /// single branch with `lifting.single_branch_bev = volume_reduction`. Otherwise the single
+    /// branch pools full pillars.
+    pub fn reduces_volume(&self) -> bool {
+        self.lifting.mode == LiftingMode::Hybrid
+            || self.lifting.single_branch_bev == SingleBranchBev::VolumeReduction
+    }
+
     /// Checks every field and the relations between sections. The error's `field` is the
     /// dotted path (`head.tasks`, `grid.x_bound`).
     pub fn validate(&self) -> Result<(), ConfigError> {
@@ -690,7 +700,7 @@ impl DetectorConfig {
                 ));
             }
         }
-        if self.lifting.mode == LiftingMode::Hybrid && !(1..=8).contains(&nz) {
+        if self.reduces_volume() && !(1..=8).contains(&nz) {
             return Err(ConfigError::new(
                 "grid.z_bound",
                 format!("{nz} cells"),

@@ -665,6 +665,30 @@ pub struct LiftingConfig {
     /// How the 27-d camera vector is normalised before the camera-aware MLPs.
     #[serde(default, skip_serializing_if = "CameraNorm::is_batch")]
     pub camera_norm: CameraNorm,
+    /// What the single-branch modes put between their pooled volume and the BEV encoder
+    /// (ignored by the hybrid, whose fuser has its own volume reduction).
+    #[serde(default, skip_serializing_if = "SingleBranchBev::is_pillars")]
+    pub single_branch_bev: SingleBranchBev,
+}
+
+/// The BEV of a single-branch mode (`depth_only`, `height_only`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SingleBranchBev {
+    /// As BEVDepth and BEVHeight: the branch pooled into full pillars (the grid's z range as one
+    /// cell) goes straight to the BEV encoder.
+    #[default]
+    Pillars,
+    /// As the hybrid without its fuser: the branch pooled into the grid's partial pillars, then
+    /// the same volume reduction (`depth_height_feature_fuse.volume_pp`, AddFuser's names), so an
+    /// ablation compares lifting sources through the same BEV layers (issue 23).
+    VolumeReduction,
+}
+
+impl SingleBranchBev {
+    pub fn is_pillars(&self) -> bool {
+        *self == SingleBranchBev::Pillars
+    }
 }
 
 /// The normalisation of the camera vector (DepthHeightNet's `bn`, a BatchNorm1d(27)).
@@ -695,6 +719,7 @@ impl Default for LiftingConfig {
             mid_channels: 512,
             aspp_dropout: 0.5,
             camera_norm: CameraNorm::Batch,
+            single_branch_bev: SingleBranchBev::Pillars,
         }
     }
 }

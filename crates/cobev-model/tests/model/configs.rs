@@ -11,7 +11,7 @@ use candle_nn::{VarBuilder, VarMap};
 use cobev_data::augmentation::augment::{BdaParams, IdaParams};
 use cobev_data::frames::CameraCalib;
 use cobev_model::batch::Batch;
-use cobev_model::config::{DetectorConfig, FusionMethod, LiftingMode};
+use cobev_model::config::{DetectorConfig, FusionMethod, LiftingMode, SingleBranchBev};
 use cobev_model::detector::{parameter_table, varmap_table, Detector};
 use cobev_model::lifting::lifting_geometry::LiftingCamera;
 use cobev_model::nn::CountParams;
@@ -141,6 +141,43 @@ fn single_branch_modes_build_only_their_branch() {
         .params
         .keys()
         .any(|k| k.contains("depth_height_net.height")));
+}
+
+/// `lifting.single_branch_bev = volume_reduction`: a single branch gets exactly the hybrid
+/// AddFuser's BEV layers (same names and shapes under `depth_height_feature_fuse`), and the
+/// default stays out of written configs.
+#[test]
+fn single_branch_volume_reduction_has_the_add_fusers_layers() {
+    let mut add = config("dair_r50_128x128.json");
+    add.fusion.method = FusionMethod::Add;
+    let mut single = config("dair_r50_128x128.json");
+    single.lifting.mode = LiftingMode::HeightOnly;
+    let json = serde_json::to_string(&single).unwrap();
+    assert!(!json.contains("single_branch_bev"), "{json}");
+    single.lifting.single_branch_bev = SingleBranchBev::VolumeReduction;
+    single.validate().unwrap();
+    let under = |t: &cobev_model::param_count::ParamTable| -> Vec<(String, usize)> {
+        t.params
+            .iter()
+            .filter(|(k, _)| k.starts_with("backbone.depth_height_feature_fuse."))
+            .map(|(k, v)| (k.clone(), *v))
+            .collect()
+    };
+    let (a, s) = (
+        parameter_table(&add).unwrap(),
+        parameter_table(&single).unwrap(),
+    );
+    assert_eq!(under(&a), under(&s));
+    assert_eq!(s.under("backbone.depth_height_feature_fuse"), 9_680_720);
+    let back: DetectorConfig =
+        serde_json::from_str(&serde_json::to_string(&single).unwrap()).unwrap();
+    assert_eq!(
+        back.lifting.single_branch_bev,
+        SingleBranchBev::VolumeReduction
+    );
+    let mut bad: serde_json::Value = serde_json::from_str(&json).unwrap();
+    bad["lifting"]["single_branch_bev"] = "voxels".into();
+    assert!(serde_json::from_value::<DetectorConfig>(bad).is_err());
 }
 
 /// A batch of random images for a config (no ground truth).

@@ -9,7 +9,7 @@ use candle_core::{Device, Tensor};
 use cobev_data::augmentation::augment::{BdaParams, IdaParams};
 use cobev_data::frames::{CameraCalib, EgoBox, Vec3};
 use cobev_model::batch::Batch;
-use cobev_model::config::{DetectorConfig, LiftingMode};
+use cobev_model::config::{DetectorConfig, LiftingMode, SingleBranchBev};
 use cobev_model::detector::Detector;
 use cobev_model::head::targets::GtObject;
 use cobev_model::lifting::lifting_geometry::LiftingCamera;
@@ -89,7 +89,10 @@ fn batch(cfg: &DetectorConfig, images: Tensor) -> Batch {
 }
 
 fn check(mode: LiftingMode, params: &[&str]) {
-    let cfg = micro(mode);
+    check_config(micro(mode), params)
+}
+
+fn check_config(cfg: DetectorConfig, params: &[&str]) {
     let [h, w] = cfg.frustum.final_dim;
     let x = seeded_uniform(&[2, 3, h, w], -2.0, 2.0, 1, &Device::Cpu).unwrap();
     let build = |vb: candle_nn::VarBuilder| Detector::new(cfg.clone(), vb);
@@ -130,6 +133,22 @@ fn single_branch_detector_gradients_match_finite_differences() {
         LiftingMode::HeightOnly,
         &[
             "backbone.depth_height_net.height_layer.weight",
+            "head.neck.deblocks.0.0.weight",
+        ],
+    );
+}
+
+/// A single branch through the hybrid's volume reduction (`single_branch_bev =
+/// volume_reduction`): partial pillars in, the reduction wired between pooling and the trunk.
+#[test]
+fn single_branch_volume_reduction_gradients_match_finite_differences() {
+    let mut cfg = micro(LiftingMode::DepthOnly);
+    cfg.lifting.single_branch_bev = SingleBranchBev::VolumeReduction;
+    check_config(
+        cfg,
+        &[
+            "backbone.depth_height_net.depth_conv.5.weight",
+            "backbone.depth_height_feature_fuse.volume_pp.model.0.conv1.weight",
             "head.neck.deblocks.0.0.weight",
         ],
     );
