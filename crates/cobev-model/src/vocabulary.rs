@@ -102,3 +102,16 @@ pub(crate) fn check_pos(field: &str, v: f64, hi: f64) -> Result<(), ConfigError>
         ))
     }
 }
+
+/// How a physical box (l along the heading, w across) is written into the head's
+/// (dx, dy, dz) regression channels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum BoxConvention {
+    /// dx = l (along the heading), dy = w: the geometric meaning of the channels.
+    #[default]
+    Physical,
+    /// The reference's quirk (datasets.md §3): dx = w, dy = l, yaw unchanged, so the training
+    /// footprint is the physical one turned by 90°. Needed to use reference weights.
+    ReferenceDxW,
+}

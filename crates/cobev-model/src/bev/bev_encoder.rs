@@ -16,11 +16,106 @@
 
 use candle_core::{bail, Result, Tensor};
 use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
 
-use crate::config::BevEncoderConfig;
 use crate::image::backbone::{ResNet, ResNetConfig};
 use crate::image::neck::{SecondFpn, SecondFpnConfig};
 use crate::nn::{BatchNormConfig, CountParams};
+use crate::vocabulary::{in_range, ConfigError};
+
+// ---------------------------------------------------------------------------------------------
+// Config section (re-exported by `crate::config`)
+// ---------------------------------------------------------------------------------------------
+
+/// The BEV encoder: a ResNet trunk without max-pool plus a SECONDFPN on
+/// [input, L1, L2, L3] (architecture.md §4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BevEncoderConfig {
+    /// Trunk depth: 18 or 34 (BasicBlocks).
+    pub depth: usize,
+    pub base_channels: usize,
+    /// Per-stage strides; the number of stages is their count (1..=4).
+    pub strides: Vec<usize>,
+    /// SECONDFPN output channels per input ([input, L1, L2, …]); their sum feeds the head.
+    pub neck_out_channels: Vec<usize>,
+}
+
+impl Default for BevEncoderConfig {
+    fn default() -> Self {
+        BevEncoderConfig {
+            depth: 18,
+            base_channels: 160,
+            strides: vec![1, 2, 2],
+            neck_out_channels: vec![64; 4],
+        }
+    }
+}
+
+impl BevEncoderConfig {
+    /// Output channels of the trunk stages.
+    pub fn stage_channels(&self) -> Vec<usize> {
+        (0..self.strides.len())
+            .map(|i| self.base_channels << i)
+            .collect()
+    }
+
+    /// Overall stride of each neck input relative to the BEV map: [1, stem·s1, …].
+    pub fn level_strides(&self) -> Vec<usize> {
+        let mut out = vec![1];
+        let mut s = 2; // the stem conv is 7×7 stride 2
+        for st in &self.strides {
+            s *= st;
+            out.push(s);
+        }
+        out
+    }
+
+    pub fn out_channels(&self) -> usize {
+        self.neck_out_channels.iter().sum()
+    }
+
+    pub(crate) fn validate(&self) -> std::result::Result<(), ConfigError> {
+        if ![18, 34].contains(&self.depth) {
+            return Err(ConfigError::new(
+                "depth",
+                self.depth.to_string(),
+                "18 or 34 (BasicBlock trunks)",
+            ));
+        }
+        in_range("base_channels", self.base_channels, 1, 1024)?;
+        if !(1..=4).contains(&self.strides.len()) {
+            return Err(ConfigError::new(
+                "strides",
+                format!("{:?}", self.strides),
+                "1 to 4 stage strides",
+            ));
+        }
+        for (i, s) in self.strides.iter().enumerate() {
+            if ![1, 2].contains(s) {
+                return Err(ConfigError::new(
+                    format!("strides[{i}]"),
+                    s.to_string(),
+                    "1 or 2",
+                ));
+            }
+        }
+        if self.neck_out_channels.len() != self.strides.len() + 1 {
+            return Err(ConfigError::new(
+                "neck_out_channels",
+                format!("{:?}", self.neck_out_channels),
+                format!(
+                    "{} values (the BEV input plus one per trunk stage)",
+                    self.strides.len() + 1
+                ),
+            ));
+        }
+        for (i, c) in self.neck_out_channels.iter().enumerate() {
+            in_range(&format!("neck_out_channels[{i}]"), *c, 1, 1024)?;
+        }
+        Ok(())
+    }
+}
 
 /// The trunk's mmdet `ResNet` settings for a BEV map of `in_channels`.
 pub fn trunk_config(cfg: &BevEncoderConfig, in_channels: usize) -> ResNetConfig {

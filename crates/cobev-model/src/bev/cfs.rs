@@ -26,11 +26,26 @@
 use candle_core::{Module, ModuleT, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use cobev_ops::relu::relu;
+use serde::{Deserialize, Serialize};
 
 use crate::bev::volume_reduction::VolumeReduce;
-use crate::config::CfsVariant;
 use crate::nn::conv3d::Conv3d;
 use crate::nn::{BatchNorm, BatchNormConfig, CountParams};
+
+// ---------------------------------------------------------------------------------------------
+// Config section (re-exported by `crate::config`)
+// ---------------------------------------------------------------------------------------------
+
+/// Which CFS the detector builds (architecture.md §3, "How the paper's CFS differs").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum CfsVariant {
+    /// The paper: G_fuse(F1 + F2), a skip connection over the two selection stages.
+    #[default]
+    Paper,
+    /// The released code: F2 only.
+    Reference,
+}
 
 /// `w ⊙ d + (1 − w) ⊙ h` with `w` broadcast (per channel or per voxel), as the reference writes it.
 pub fn blend(w: &Tensor, d: &Tensor, h: &Tensor) -> Result<Tensor> {

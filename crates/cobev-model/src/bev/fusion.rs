@@ -24,13 +24,75 @@
 use candle_core::{Module, ModuleT, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use cobev_ops::relu::relu;
+use serde::{Deserialize, Serialize};
 
-use crate::bev::cfs::{blend, CfsFusion, Encoder3d, SpatialGate3d};
+use crate::bev::cfs::{blend, CfsFusion, CfsVariant, Encoder3d, SpatialGate3d};
 use crate::bev::fusion_2d::{AffFuser, Cbam2dFuser};
 use crate::bev::volume_reduction::VolumeReduce;
-use crate::config::{FusionConfig, FusionMethod};
 use crate::nn::conv3d::Conv3d;
 use crate::nn::{BatchNorm, BatchNormConfig, CountParams};
+use crate::vocabulary::{in_range, ConfigError};
+
+// ---------------------------------------------------------------------------------------------
+// Config section (re-exported by `crate::config`)
+// ---------------------------------------------------------------------------------------------
+
+/// How the depth volume D and the height volume H are fused (architecture.md §3; paper fusion
+/// ablation). The mapping of the paper's names to the code's modules is the one in the notes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum FusionMethod {
+    /// The paper's Complementary Feature Selection (the code's `cbam` → `CFSFusion`).
+    #[default]
+    Cfs,
+    /// D + H (`add` → AddFuser).
+    Add,
+    /// cat[D, H] through a light volume reduction (`cat` → CatFuser).
+    Concat,
+    /// Channel Attention₃D (`channel` → ChannelFusion).
+    Ca3d,
+    /// Spatial Attention₃D: a per-voxel weight map from a CBAM spatial gate (fusion.rs; no
+    /// released module — the notes guess VisFuser, which is `VisFuser` here).
+    Sa3d,
+    /// VisFuser, hard-wired in the released `CoBEV` model (`models/cobev.py`).
+    VisFuser,
+    /// The paper's 2-D BEV row "CBAM": each volume reduced to BEV, CBAM on the two maps
+    /// (`bev/fusion_2d.rs`; no released module).
+    Cbam2d,
+    /// The paper's 2-D BEV row "Attention Feature Fusion" (AFF), likewise.
+    Aff,
+}
+
+/// Fusion of the two volumes (hybrid lifting only).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FusionConfig {
+    pub method: FusionMethod,
+    pub cfs_variant: CfsVariant,
+    /// r of CFS stage 1's MLP (2C → 2C/r → C); the paper gives none, the code uses 10.
+    pub cfs_reduction_ratio: usize,
+}
+
+impl Default for FusionConfig {
+    fn default() -> Self {
+        FusionConfig {
+            method: FusionMethod::Cfs,
+            cfs_variant: CfsVariant::Paper,
+            cfs_reduction_ratio: 10,
+        }
+    }
+}
+
+impl FusionConfig {
+    pub(crate) fn validate(&self, channels: usize) -> std::result::Result<(), ConfigError> {
+        in_range(
+            "cfs_reduction_ratio",
+            self.cfs_reduction_ratio,
+            1,
+            2 * channels,
+        )
+    }
+}
 
 /// `volume_reduce(D + H)`.
 #[derive(Debug, Clone)]

@@ -26,11 +26,79 @@ use candle_core::{bail, Result, Tensor};
 use cobev_data::frames::Vec3;
 use cobev_ops::voxel_pooling::{voxel_pooling, PoolingPlan, DROPPED};
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 
-use crate::config::GridConfig;
 use crate::lifting::frustum::{Frustum, FrustumConfig};
 use crate::lifting::lifting_geometry::{LiftingCamera, LiftingTransform};
 use crate::vocabulary::{ConfigError, Convention};
+
+// ---------------------------------------------------------------------------------------------
+// Config section (re-exported by `crate::config`)
+// ---------------------------------------------------------------------------------------------
+
+/// The voxel grid of the partial-pillar pooling; its x/y cells are the BEV cells.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GridConfig {
+    /// [lower, upper, cell] per axis (ego frame, metres).
+    pub x_bound: [f64; 3],
+    pub y_bound: [f64; 3],
+    pub z_bound: [f64; 3],
+}
+
+impl Default for GridConfig {
+    fn default() -> Self {
+        GridConfig {
+            x_bound: [0.0, 102.4, 0.4],
+            y_bound: [-51.2, 51.2, 0.4],
+            z_bound: [-5.0, 3.0, 1.0],
+        }
+    }
+}
+
+impl GridConfig {
+    /// (nx, ny, nz) as the reference's `voxel_num` (`LongTensor((upper − lower)/cell)`).
+    pub fn size(&self) -> [usize; 3] {
+        [
+            axis_cells(&self.x_bound),
+            axis_cells(&self.y_bound),
+            axis_cells(&self.z_bound),
+        ]
+    }
+
+    pub fn validate(&self) -> std::result::Result<(), ConfigError> {
+        for (name, b) in [
+            ("x_bound", self.x_bound),
+            ("y_bound", self.y_bound),
+            ("z_bound", self.z_bound),
+        ] {
+            let [lo, hi, c] = b;
+            if !(lo.is_finite() && hi.is_finite() && c.is_finite() && hi > lo && c > 0.0) {
+                return Err(ConfigError::new(
+                    name,
+                    format!("{b:?}"),
+                    "[lower, upper, cell] with lower < upper and cell > 0",
+                ));
+            }
+            let n = (hi - lo) / c;
+            if (n - n.round()).abs() > 1e-6 || !(1.0..=4096.0).contains(&n.round()) {
+                return Err(ConfigError::new(
+                    name,
+                    format!("{b:?}"),
+                    "a range that is a whole number (1..4096) of cells",
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Truncating like `LongTensor`, after absorbing the rounding of (hi − lo)/cell (e.g. 0.8 m
+/// cells over 102.4 m give 127.99999999999999 in f64 but exactly 128 in the reference's f32).
+fn axis_cells(b: &[f64; 3]) -> usize {
+    let n = (b[1] - b[0]) / b[2];
+    (n + 1e-6).floor() as usize
+}
 
 /// The voxel grid ([`GridConfig`]: X and Y span the BEV plane, Z the height; Z′ = nz is the
 /// number of partial pillars) with its index rule.

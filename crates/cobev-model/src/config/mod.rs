@@ -15,539 +15,30 @@ use cobev_data::DataError;
 use serde::{Deserialize, Serialize};
 
 use crate::lifting::frustum::FrustumConfig;
-use crate::vocabulary::{in_range, in_range_f64, ConfigError, Convention};
+use crate::vocabulary::{ConfigError, Convention};
 
 pub mod memory;
 
 // The sections defined beside the code they configure, re-exported so that the whole config
 // tree reads from this module.
+pub use crate::bev::bev_encoder::BevEncoderConfig;
+pub use crate::bev::cfs::CfsVariant;
+pub use crate::bev::fusion::{FusionConfig, FusionMethod};
+pub use crate::bev::partial_pillar_pooling::GridConfig;
+pub use crate::head::centerpoint_head::{nuscenes_tasks, HeadConfig};
+pub use crate::head::decode::DecodeConfig;
+pub use crate::head::losses::LossConfig;
+pub use crate::head::targets::TargetConfig;
 pub use crate::image::backbone::ImageBackboneConfig;
 pub use crate::image::image_norm::{ChannelOrder, ImageConfig};
 pub use crate::image::neck::ImageNeckConfig;
 pub use crate::lifting::camera_aware_hybrid_lifting::{
     CameraNorm, LiftingConfig, LiftingMode, SingleBranchBev,
 };
+pub use crate::vocabulary::BoxConvention;
 
-// ---------------------------------------------------------------------------------------------
-// Enumerations
-// ---------------------------------------------------------------------------------------------
-
-/// How the depth volume D and the height volume H are fused (architecture.md §3; paper fusion
-/// ablation). The mapping of the paper's names to the code's modules is the one in the notes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum FusionMethod {
-    /// The paper's Complementary Feature Selection (the code's `cbam` → `CFSFusion`).
-    #[default]
-    Cfs,
-    /// D + H (`add` → AddFuser).
-    Add,
-    /// cat[D, H] through a light volume reduction (`cat` → CatFuser).
-    Concat,
-    /// Channel Attention₃D (`channel` → ChannelFusion).
-    Ca3d,
-    /// Spatial Attention₃D: a per-voxel weight map from a CBAM spatial gate (fusion.rs; no
-    /// released module — the notes guess VisFuser, which is `VisFuser` here).
-    Sa3d,
-    /// VisFuser, hard-wired in the released `CoBEV` model (`models/cobev.py`).
-    VisFuser,
-    /// The paper's 2-D BEV row "CBAM": each volume reduced to BEV, CBAM on the two maps
-    /// (`bev/fusion_2d.rs`; no released module).
-    Cbam2d,
-    /// The paper's 2-D BEV row "Attention Feature Fusion" (AFF), likewise.
-    Aff,
-}
-
-/// Which CFS the detector builds (architecture.md §3, "How the paper's CFS differs").
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum CfsVariant {
-    /// The paper: G_fuse(F1 + F2), a skip connection over the two selection stages.
-    #[default]
-    Paper,
-    /// The released code: F2 only.
-    Reference,
-}
-
-/// How a physical box (l along the heading, w across) is written into the head's
-/// (dx, dy, dz) regression channels.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum BoxConvention {
-    /// dx = l (along the heading), dy = w: the geometric meaning of the channels.
-    #[default]
-    Physical,
-    /// The reference's quirk (datasets.md §3): dx = w, dy = l, yaw unchanged, so the training
-    /// footprint is the physical one turned by 90°. Needed to use reference weights.
-    ReferenceDxW,
-}
-
-// ---------------------------------------------------------------------------------------------
-// Sections
-// ---------------------------------------------------------------------------------------------
-
-/// The voxel grid of the partial-pillar pooling; its x/y cells are the BEV cells.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct GridConfig {
-    /// [lower, upper, cell] per axis (ego frame, metres).
-    pub x_bound: [f64; 3],
-    pub y_bound: [f64; 3],
-    pub z_bound: [f64; 3],
-}
-
-impl Default for GridConfig {
-    fn default() -> Self {
-        GridConfig {
-            x_bound: [0.0, 102.4, 0.4],
-            y_bound: [-51.2, 51.2, 0.4],
-            z_bound: [-5.0, 3.0, 1.0],
-        }
-    }
-}
-
-impl GridConfig {
-    /// (nx, ny, nz) as the reference's `voxel_num` (`LongTensor((upper − lower)/cell)`).
-    pub fn size(&self) -> [usize; 3] {
-        [
-            axis_cells(&self.x_bound),
-            axis_cells(&self.y_bound),
-            axis_cells(&self.z_bound),
-        ]
-    }
-
-    pub fn validate(&self) -> Result<(), ConfigError> {
-        for (name, b) in [
-            ("x_bound", self.x_bound),
-            ("y_bound", self.y_bound),
-            ("z_bound", self.z_bound),
-        ] {
-            let [lo, hi, c] = b;
-            if !(lo.is_finite() && hi.is_finite() && c.is_finite() && hi > lo && c > 0.0) {
-                return Err(ConfigError::new(
-                    name,
-                    format!("{b:?}"),
-                    "[lower, upper, cell] with lower < upper and cell > 0",
-                ));
-            }
-            let n = (hi - lo) / c;
-            if (n - n.round()).abs() > 1e-6 || !(1.0..=4096.0).contains(&n.round()) {
-                return Err(ConfigError::new(
-                    name,
-                    format!("{b:?}"),
-                    "a range that is a whole number (1..4096) of cells",
-                ));
-            }
-        }
-        Ok(())
-    }
-}
-
-/// Truncating like `LongTensor`, after absorbing the rounding of (hi − lo)/cell (e.g. 0.8 m
-/// cells over 102.4 m give 127.99999999999999 in f64 but exactly 128 in the reference's f32).
-fn axis_cells(b: &[f64; 3]) -> usize {
-    let n = (b[1] - b[0]) / b[2];
-    (n + 1e-6).floor() as usize
-}
-
-/// Fusion of the two volumes (hybrid lifting only).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct FusionConfig {
-    pub method: FusionMethod,
-    pub cfs_variant: CfsVariant,
-    /// r of CFS stage 1's MLP (2C → 2C/r → C); the paper gives none, the code uses 10.
-    pub cfs_reduction_ratio: usize,
-}
-
-impl Default for FusionConfig {
-    fn default() -> Self {
-        FusionConfig {
-            method: FusionMethod::Cfs,
-            cfs_variant: CfsVariant::Paper,
-            cfs_reduction_ratio: 10,
-        }
-    }
-}
-
-impl FusionConfig {
-    fn validate(&self, channels: usize) -> Result<(), ConfigError> {
-        in_range(
-            "cfs_reduction_ratio",
-            self.cfs_reduction_ratio,
-            1,
-            2 * channels,
-        )
-    }
-}
-
-/// The BEV encoder: a ResNet trunk without max-pool plus a SECONDFPN on
-/// [input, L1, L2, L3] (architecture.md §4).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct BevEncoderConfig {
-    /// Trunk depth: 18 or 34 (BasicBlocks).
-    pub depth: usize,
-    pub base_channels: usize,
-    /// Per-stage strides; the number of stages is their count (1..=4).
-    pub strides: Vec<usize>,
-    /// SECONDFPN output channels per input ([input, L1, L2, …]); their sum feeds the head.
-    pub neck_out_channels: Vec<usize>,
-}
-
-impl Default for BevEncoderConfig {
-    fn default() -> Self {
-        BevEncoderConfig {
-            depth: 18,
-            base_channels: 160,
-            strides: vec![1, 2, 2],
-            neck_out_channels: vec![64; 4],
-        }
-    }
-}
-
-impl BevEncoderConfig {
-    /// Output channels of the trunk stages.
-    pub fn stage_channels(&self) -> Vec<usize> {
-        (0..self.strides.len())
-            .map(|i| self.base_channels << i)
-            .collect()
-    }
-
-    /// Overall stride of each neck input relative to the BEV map: [1, stem·s1, …].
-    pub fn level_strides(&self) -> Vec<usize> {
-        let mut out = vec![1];
-        let mut s = 2; // the stem conv is 7×7 stride 2
-        for st in &self.strides {
-            s *= st;
-            out.push(s);
-        }
-        out
-    }
-
-    pub fn out_channels(&self) -> usize {
-        self.neck_out_channels.iter().sum()
-    }
-
-    fn validate(&self) -> Result<(), ConfigError> {
-        if ![18, 34].contains(&self.depth) {
-            return Err(ConfigError::new(
-                "depth",
-                self.depth.to_string(),
-                "18 or 34 (BasicBlock trunks)",
-            ));
-        }
-        in_range("base_channels", self.base_channels, 1, 1024)?;
-        if !(1..=4).contains(&self.strides.len()) {
-            return Err(ConfigError::new(
-                "strides",
-                format!("{:?}", self.strides),
-                "1 to 4 stage strides",
-            ));
-        }
-        for (i, s) in self.strides.iter().enumerate() {
-            if ![1, 2].contains(s) {
-                return Err(ConfigError::new(
-                    format!("strides[{i}]"),
-                    s.to_string(),
-                    "1 or 2",
-                ));
-            }
-        }
-        if self.neck_out_channels.len() != self.strides.len() + 1 {
-            return Err(ConfigError::new(
-                "neck_out_channels",
-                format!("{:?}", self.neck_out_channels),
-                format!(
-                    "{} values (the BEV input plus one per trunk stage)",
-                    self.strides.len() + 1
-                ),
-            ));
-        }
-        for (i, c) in self.neck_out_channels.iter().enumerate() {
-            in_range(&format!("neck_out_channels[{i}]"), *c, 1, 1024)?;
-        }
-        Ok(())
-    }
-}
-
-/// The CenterPoint head (mmdet3d `CenterHead` + `SeparateHead`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct HeadConfig {
-    /// Class names per task; labels are indices into their concatenation.
-    pub tasks: Vec<Vec<String>>,
-    /// Output channels of `shared_conv`.
-    pub share_conv_channels: usize,
-    /// Channels of each SeparateHead's hidden conv.
-    pub head_conv: usize,
-    /// Kernel of every SeparateHead conv (odd).
-    pub final_kernel: usize,
-    /// Predict (vx, vy). The reference head has them (trained towards 0); a single-frame
-    /// detector has no use for them.
-    pub velocity: bool,
-    /// Initial bias of each heatmap's last conv (−2.19 ≈ logit of 0.1).
-    pub init_bias: f64,
-    /// BEV cells per target-map cell... expressed as mmdet3d does it: the head's `voxel_size`
-    /// is the BEV cell divided by this factor, and the targets/decoding multiply it back.
-    pub out_size_factor: usize,
-}
-
-impl Default for HeadConfig {
-    fn default() -> Self {
-        HeadConfig {
-            tasks: nuscenes_tasks(),
-            share_conv_channels: 64,
-            head_conv: 64,
-            final_kernel: 3,
-            velocity: true,
-            init_bias: -2.19,
-            out_size_factor: 4,
-        }
-    }
-}
-
-/// The 10 nuScenes classes in the reference's 6 CenterPoint tasks.
-pub fn nuscenes_tasks() -> Vec<Vec<String>> {
-    [
-        &["car"][..],
-        &["truck", "construction_vehicle"],
-        &["bus", "trailer"],
-        &["barrier"],
-        &["motorcycle", "bicycle"],
-        &["pedestrian", "traffic_cone"],
-    ]
-    .iter()
-    .map(|t| t.iter().map(|s| s.to_string()).collect())
-    .collect()
-}
-
-impl HeadConfig {
-    /// All class names in label order.
-    pub fn class_names(&self) -> Vec<String> {
-        self.tasks.iter().flatten().cloned().collect()
-    }
-
-    /// Width of the regression target: reg 2, height 1, dim 3, rot 2 (+ vel 2).
-    pub fn code_size(&self) -> usize {
-        if self.velocity {
-            10
-        } else {
-            8
-        }
-    }
-
-    fn validate(&self) -> Result<(), ConfigError> {
-        if self.tasks.is_empty() || self.tasks.iter().any(|t| t.is_empty()) {
-            return Err(ConfigError::new(
-                "tasks",
-                format!("{:?}", self.tasks),
-                "at least one task, each with at least one class name",
-            ));
-        }
-        let names = self.class_names();
-        for (i, n) in names.iter().enumerate() {
-            if n.trim().is_empty() {
-                return Err(ConfigError::new(
-                    "tasks",
-                    format!("{n:?}"),
-                    "non-empty class names",
-                ));
-            }
-            if names[..i].contains(n) {
-                return Err(ConfigError::new(
-                    "tasks",
-                    n.clone(),
-                    "each class name in one task only, once",
-                ));
-            }
-        }
-        in_range("share_conv_channels", self.share_conv_channels, 1, 1024)?;
-        in_range("head_conv", self.head_conv, 1, 1024)?;
-        if self.final_kernel & 1 == 0 || !(1..=7).contains(&self.final_kernel) {
-            return Err(ConfigError::new(
-                "final_kernel",
-                self.final_kernel.to_string(),
-                "1, 3, 5 or 7",
-            ));
-        }
-        in_range_f64("init_bias", self.init_bias, -20.0, 20.0)?;
-        // It only scales the target voxel (cell / osf) back to the cell (voxel · osf): a power
-        // of two keeps that round trip exact in f32.
-        if !self.out_size_factor.is_power_of_two() || self.out_size_factor > 16 {
-            return Err(ConfigError::new(
-                "out_size_factor",
-                self.out_size_factor.to_string(),
-                "1, 2, 4, 8 or 16",
-            ));
-        }
-        Ok(())
-    }
-}
-
-/// Heatmap and regression targets (`train_cfg`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct TargetConfig {
-    /// Object slots per task and sample; boxes beyond are ignored.
-    pub max_objs: usize,
-    /// `min_overlap` of the CenterNet Gaussian radius.
-    pub gaussian_overlap: f64,
-    /// Smallest Gaussian radius, in target-map cells.
-    pub min_radius: usize,
-}
-
-impl Default for TargetConfig {
-    fn default() -> Self {
-        TargetConfig {
-            max_objs: 500,
-            gaussian_overlap: 0.1,
-            min_radius: 2,
-        }
-    }
-}
-
-impl TargetConfig {
-    fn validate(&self) -> Result<(), ConfigError> {
-        in_range("max_objs", self.max_objs, 1, 100_000)?;
-        if !(self.gaussian_overlap > 0.0 && self.gaussian_overlap < 1.0) {
-            return Err(ConfigError::new(
-                "gaussian_overlap",
-                self.gaussian_overlap.to_string(),
-                "a value in (0, 1)",
-            ));
-        }
-        in_range("min_radius", self.min_radius, 0, 64)
-    }
-}
-
-fn is_zero(v: &f64) -> bool {
-    *v == 0.0
-}
-
-/// The detection loss.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct LossConfig {
-    /// GaussianFocalLoss α (the exponent on (1 − p) and p).
-    pub focal_alpha: f64,
-    /// GaussianFocalLoss γ (the exponent on (1 − target) of negatives).
-    pub focal_gamma: f64,
-    pub heatmap_weight: f64,
-    /// L1 loss weight (0.25).
-    pub bbox_weight: f64,
-    /// Per-channel weights of the regression target (length = the head's code size).
-    pub code_weights: Vec<f64>,
-    /// Weight of the dense depth supervision (`depth_height_supervision`; BEVDepth uses 3).
-    /// 0 = off, the paper's default.
-    #[serde(skip_serializing_if = "is_zero")]
-    pub depth_weight: f64,
-    /// Weight of the dense height supervision. 0 = off, the paper's default.
-    #[serde(skip_serializing_if = "is_zero")]
-    pub height_weight: f64,
-}
-
-impl Default for LossConfig {
-    fn default() -> Self {
-        LossConfig {
-            focal_alpha: 2.0,
-            focal_gamma: 4.0,
-            heatmap_weight: 1.0,
-            bbox_weight: 0.25,
-            code_weights: vec![1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.5, 0.5],
-            depth_weight: 0.0,
-            height_weight: 0.0,
-        }
-    }
-}
-
-impl LossConfig {
-    fn validate(&self, code_size: usize) -> Result<(), ConfigError> {
-        in_range_f64("focal_alpha", self.focal_alpha, 0.0, 10.0)?;
-        in_range_f64("focal_gamma", self.focal_gamma, 0.0, 10.0)?;
-        in_range_f64("heatmap_weight", self.heatmap_weight, 0.0, 1e3)?;
-        in_range_f64("bbox_weight", self.bbox_weight, 0.0, 1e3)?;
-        in_range_f64("depth_weight", self.depth_weight, 0.0, 1e3)?;
-        in_range_f64("height_weight", self.height_weight, 0.0, 1e3)?;
-        if self.code_weights.len() != code_size {
-            return Err(ConfigError::new(
-                "code_weights",
-                format!("{:?}", self.code_weights),
-                format!(
-                    "{code_size} weights (reg 2, height 1, dim 3, rot 2{}), matching head.velocity",
-                    if code_size == 10 { ", vel 2" } else { "" }
-                ),
-            ));
-        }
-        for (i, w) in self.code_weights.iter().enumerate() {
-            in_range_f64(&format!("code_weights[{i}]"), *w, 0.0, 1e3)?;
-        }
-        Ok(())
-    }
-}
-
-/// Decoding (`bbox_coder` + `test_cfg`) and the KITTI export (`result2kitti`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct DecodeConfig {
-    /// Top-K over (class, y, x) per task.
-    pub max_num: usize,
-    /// Keep scores strictly above this.
-    pub score_threshold: f64,
-    /// [x0, y0, z0, x1, y1, z1]: box centres (z = centre) outside are dropped.
-    pub post_center_range: [f64; 6],
-    /// Circle-NMS threshold per task, a **squared** centre distance in m².
-    pub nms_min_radius: Vec<f64>,
-    /// Boxes kept per task after NMS.
-    pub post_max_size: usize,
-    /// `result2kitti`'s score filter.
-    pub kitti_score_threshold: f64,
-}
-
-impl Default for DecodeConfig {
-    fn default() -> Self {
-        DecodeConfig {
-            max_num: 500,
-            score_threshold: 0.1,
-            post_center_range: [0.0, -61.2, -10.0, 122.4, 61.2, 10.0],
-            nms_min_radius: vec![4.0, 12.0, 10.0, 1.0, 0.85, 0.175],
-            post_max_size: 83,
-            kitti_score_threshold: 0.45,
-        }
-    }
-}
-
-impl DecodeConfig {
-    fn validate(&self, num_tasks: usize) -> Result<(), ConfigError> {
-        in_range("max_num", self.max_num, 1, 100_000)?;
-        in_range_f64("score_threshold", self.score_threshold, 0.0, 1.0)?;
-        let r = self.post_center_range;
-        if r.iter().any(|v| !v.is_finite()) || r[0] > r[3] || r[1] > r[4] || r[2] > r[5] {
-            return Err(ConfigError::new(
-                "post_center_range",
-                format!("{r:?}"),
-                "[x0, y0, z0, x1, y1, z1] with finite lower ≤ upper",
-            ));
-        }
-        if self.nms_min_radius.len() != num_tasks {
-            return Err(ConfigError::new(
-                "nms_min_radius",
-                format!("{:?}", self.nms_min_radius),
-                format!("{num_tasks} values, one per head task"),
-            ));
-        }
-        for (i, v) in self.nms_min_radius.iter().enumerate() {
-            in_range_f64(&format!("nms_min_radius[{i}]"), *v, 0.0, 1e4)?;
-        }
-        in_range("post_max_size", self.post_max_size, 1, 100_000)?;
-        in_range_f64(
-            "kitti_score_threshold",
-            self.kitti_score_threshold,
-            0.0,
-            1.0,
-        )
-    }
-}
+use crate::head::decode::DecodeSpec;
+use crate::head::targets::TargetSpec;
 
 // ---------------------------------------------------------------------------------------------
 // The whole detector
@@ -802,6 +293,67 @@ impl DetectorConfig {
             }
         }
         Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The head's settings, gathered from several sections (kept here so that the head's files do
+// not depend on the whole config)
+// ---------------------------------------------------------------------------------------------
+
+impl DecodeSpec {
+    /// The settings of the whole config this part reads.
+    pub fn from_config(cfg: &DetectorConfig) -> Self {
+        let osf = cfg.head.out_size_factor;
+        let (x0, y0, cell) = cfg.bev_origin_and_cell();
+        let mut off = 0;
+        let task_offsets = cfg
+            .head
+            .tasks
+            .iter()
+            .map(|t| {
+                let o = off;
+                off += t.len();
+                o
+            })
+            .collect();
+        let r = cfg.decode.post_center_range;
+        DecodeSpec {
+            x0: x0 as f32,
+            y0: y0 as f32,
+            voxel: [(cell / osf as f64) as f32; 2],
+            out_size_factor: osf,
+            max_num: cfg.decode.max_num,
+            score_threshold: cfg.decode.score_threshold as f32,
+            post_center_range: r.map(|v| v as f32),
+            nms_min_radius: cfg.decode.nms_min_radius.clone(),
+            post_max_size: cfg.decode.post_max_size,
+            convention: cfg.box_convention,
+            task_offsets,
+        }
+    }
+}
+
+impl TargetSpec {
+    /// The settings of the whole config this part reads.
+    pub fn from_config(cfg: &DetectorConfig) -> Self {
+        let (ny, nx) = cfg.bev_size();
+        let osf = cfg.head.out_size_factor;
+        let (x0, y0, cell) = cfg.bev_origin_and_cell();
+        TargetSpec {
+            x0: x0 as f32,
+            y0: y0 as f32,
+            voxel: [(cell / osf as f64) as f32; 2],
+            out_size_factor: osf,
+            map_w: nx,
+            map_h: ny,
+            task_sizes: cfg.head.tasks.iter().map(Vec::len).collect(),
+            max_objs: cfg.targets.max_objs,
+            gaussian_overlap: cfg.targets.gaussian_overlap as f32,
+            min_radius: cfg.targets.min_radius,
+            velocity: cfg.head.velocity,
+            convention: cfg.box_convention,
+        }
     }
 }
 

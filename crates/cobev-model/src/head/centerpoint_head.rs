@@ -16,9 +16,128 @@
 use candle_core::{Module, ModuleT, Result, Tensor};
 use candle_nn::init::Init;
 use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
 
-use crate::config::HeadConfig;
 use crate::nn::{BatchNorm, BatchNormConfig, Conv2d, Conv2dConfig, ConvInit, CountParams};
+use crate::vocabulary::{in_range, in_range_f64, ConfigError};
+
+// ---------------------------------------------------------------------------------------------
+// Config section (re-exported by `crate::config`)
+// ---------------------------------------------------------------------------------------------
+
+/// The CenterPoint head (mmdet3d `CenterHead` + `SeparateHead`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HeadConfig {
+    /// Class names per task; labels are indices into their concatenation.
+    pub tasks: Vec<Vec<String>>,
+    /// Output channels of `shared_conv`.
+    pub share_conv_channels: usize,
+    /// Channels of each SeparateHead's hidden conv.
+    pub head_conv: usize,
+    /// Kernel of every SeparateHead conv (odd).
+    pub final_kernel: usize,
+    /// Predict (vx, vy). The reference head has them (trained towards 0); a single-frame
+    /// detector has no use for them.
+    pub velocity: bool,
+    /// Initial bias of each heatmap's last conv (−2.19 ≈ logit of 0.1).
+    pub init_bias: f64,
+    /// BEV cells per target-map cell... expressed as mmdet3d does it: the head's `voxel_size`
+    /// is the BEV cell divided by this factor, and the targets/decoding multiply it back.
+    pub out_size_factor: usize,
+}
+
+impl Default for HeadConfig {
+    fn default() -> Self {
+        HeadConfig {
+            tasks: nuscenes_tasks(),
+            share_conv_channels: 64,
+            head_conv: 64,
+            final_kernel: 3,
+            velocity: true,
+            init_bias: -2.19,
+            out_size_factor: 4,
+        }
+    }
+}
+
+/// The 10 nuScenes classes in the reference's 6 CenterPoint tasks.
+pub fn nuscenes_tasks() -> Vec<Vec<String>> {
+    [
+        &["car"][..],
+        &["truck", "construction_vehicle"],
+        &["bus", "trailer"],
+        &["barrier"],
+        &["motorcycle", "bicycle"],
+        &["pedestrian", "traffic_cone"],
+    ]
+    .iter()
+    .map(|t| t.iter().map(|s| s.to_string()).collect())
+    .collect()
+}
+
+impl HeadConfig {
+    /// All class names in label order.
+    pub fn class_names(&self) -> Vec<String> {
+        self.tasks.iter().flatten().cloned().collect()
+    }
+
+    /// Width of the regression target: reg 2, height 1, dim 3, rot 2 (+ vel 2).
+    pub fn code_size(&self) -> usize {
+        if self.velocity {
+            10
+        } else {
+            8
+        }
+    }
+
+    pub(crate) fn validate(&self) -> std::result::Result<(), ConfigError> {
+        if self.tasks.is_empty() || self.tasks.iter().any(|t| t.is_empty()) {
+            return Err(ConfigError::new(
+                "tasks",
+                format!("{:?}", self.tasks),
+                "at least one task, each with at least one class name",
+            ));
+        }
+        let names = self.class_names();
+        for (i, n) in names.iter().enumerate() {
+            if n.trim().is_empty() {
+                return Err(ConfigError::new(
+                    "tasks",
+                    format!("{n:?}"),
+                    "non-empty class names",
+                ));
+            }
+            if names[..i].contains(n) {
+                return Err(ConfigError::new(
+                    "tasks",
+                    n.clone(),
+                    "each class name in one task only, once",
+                ));
+            }
+        }
+        in_range("share_conv_channels", self.share_conv_channels, 1, 1024)?;
+        in_range("head_conv", self.head_conv, 1, 1024)?;
+        if self.final_kernel & 1 == 0 || !(1..=7).contains(&self.final_kernel) {
+            return Err(ConfigError::new(
+                "final_kernel",
+                self.final_kernel.to_string(),
+                "1, 3, 5 or 7",
+            ));
+        }
+        in_range_f64("init_bias", self.init_bias, -20.0, 20.0)?;
+        // It only scales the target voxel (cell / osf) back to the cell (voxel · osf): a power
+        // of two keeps that round trip exact in f32.
+        if !self.out_size_factor.is_power_of_two() || self.out_size_factor > 16 {
+            return Err(ConfigError::new(
+                "out_size_factor",
+                self.out_size_factor.to_string(),
+                "1, 2, 4, 8 or 16",
+            ));
+        }
+        Ok(())
+    }
+}
 
 /// mmcv `ConvModule(conv, bn, relu)` with the names `conv` and `bn`.
 #[derive(Debug, Clone)]

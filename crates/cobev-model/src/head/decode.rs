@@ -21,10 +21,78 @@ use cobev_data::formats::dair::{alpha_bevheight, RyConvention};
 use cobev_data::formats::kitti::KittiObject;
 use cobev_data::frames::{image_extent, transform_point, CameraCalib, EgoBox, Vec3};
 use cobev_data::policy::PRED_DIM_RANGE_M;
+use serde::{Deserialize, Serialize};
 
-use crate::config::{BoxConvention, DetectorConfig};
 use crate::head::centerpoint_head::{HeadOutput, TaskOutput};
 use crate::head::targets::box_from_code;
+use crate::vocabulary::{in_range, in_range_f64, BoxConvention, ConfigError};
+
+// ---------------------------------------------------------------------------------------------
+// Config section (re-exported by `crate::config`)
+// ---------------------------------------------------------------------------------------------
+
+/// Decoding (`bbox_coder` + `test_cfg`) and the KITTI export (`result2kitti`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DecodeConfig {
+    /// Top-K over (class, y, x) per task.
+    pub max_num: usize,
+    /// Keep scores strictly above this.
+    pub score_threshold: f64,
+    /// [x0, y0, z0, x1, y1, z1]: box centres (z = centre) outside are dropped.
+    pub post_center_range: [f64; 6],
+    /// Circle-NMS threshold per task, a **squared** centre distance in m².
+    pub nms_min_radius: Vec<f64>,
+    /// Boxes kept per task after NMS.
+    pub post_max_size: usize,
+    /// `result2kitti`'s score filter.
+    pub kitti_score_threshold: f64,
+}
+
+impl Default for DecodeConfig {
+    fn default() -> Self {
+        DecodeConfig {
+            max_num: 500,
+            score_threshold: 0.1,
+            post_center_range: [0.0, -61.2, -10.0, 122.4, 61.2, 10.0],
+            nms_min_radius: vec![4.0, 12.0, 10.0, 1.0, 0.85, 0.175],
+            post_max_size: 83,
+            kitti_score_threshold: 0.45,
+        }
+    }
+}
+
+impl DecodeConfig {
+    pub(crate) fn validate(&self, num_tasks: usize) -> std::result::Result<(), ConfigError> {
+        in_range("max_num", self.max_num, 1, 100_000)?;
+        in_range_f64("score_threshold", self.score_threshold, 0.0, 1.0)?;
+        let r = self.post_center_range;
+        if r.iter().any(|v| !v.is_finite()) || r[0] > r[3] || r[1] > r[4] || r[2] > r[5] {
+            return Err(ConfigError::new(
+                "post_center_range",
+                format!("{r:?}"),
+                "[x0, y0, z0, x1, y1, z1] with finite lower ≤ upper",
+            ));
+        }
+        if self.nms_min_radius.len() != num_tasks {
+            return Err(ConfigError::new(
+                "nms_min_radius",
+                format!("{:?}", self.nms_min_radius),
+                format!("{num_tasks} values, one per head task"),
+            ));
+        }
+        for (i, v) in self.nms_min_radius.iter().enumerate() {
+            in_range_f64(&format!("nms_min_radius[{i}]"), *v, 0.0, 1e4)?;
+        }
+        in_range("post_max_size", self.post_max_size, 1, 100_000)?;
+        in_range_f64(
+            "kitti_score_threshold",
+            self.kitti_score_threshold,
+            0.0,
+            1.0,
+        )
+    }
+}
 
 /// Decoding settings (from [`DetectorConfig`]).
 #[derive(Debug, Clone, PartialEq)]
@@ -41,38 +109,6 @@ pub struct DecodeSpec {
     pub convention: BoxConvention,
     /// Label of each task's first class.
     pub task_offsets: Vec<usize>,
-}
-
-impl DecodeSpec {
-    pub fn from_config(cfg: &DetectorConfig) -> Self {
-        let osf = cfg.head.out_size_factor;
-        let (x0, y0, cell) = cfg.bev_origin_and_cell();
-        let mut off = 0;
-        let task_offsets = cfg
-            .head
-            .tasks
-            .iter()
-            .map(|t| {
-                let o = off;
-                off += t.len();
-                o
-            })
-            .collect();
-        let r = cfg.decode.post_center_range;
-        DecodeSpec {
-            x0: x0 as f32,
-            y0: y0 as f32,
-            voxel: [(cell / osf as f64) as f32; 2],
-            out_size_factor: osf,
-            max_num: cfg.decode.max_num,
-            score_threshold: cfg.decode.score_threshold as f32,
-            post_center_range: r.map(|v| v as f32),
-            nms_min_radius: cfg.decode.nms_min_radius.clone(),
-            post_max_size: cfg.decode.post_max_size,
-            convention: cfg.box_convention,
-            task_offsets,
-        }
-    }
 }
 
 /// One detected box.
@@ -422,6 +458,7 @@ pub fn to_kitti(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::DetectorConfig;
 
     #[test]
     fn top_k_orders_and_breaks_ties_by_index() {

@@ -15,10 +15,80 @@
 //! in f64 in the tests.
 
 use candle_core::{bail, DType, Result, Tensor};
+use serde::{Deserialize, Serialize};
 
-use crate::config::LossConfig;
 use crate::head::centerpoint_head::HeadOutput;
 use crate::head::targets::{Targets, TaskTargets};
+use crate::vocabulary::{in_range_f64, ConfigError};
+
+// ---------------------------------------------------------------------------------------------
+// Config section (re-exported by `crate::config`)
+// ---------------------------------------------------------------------------------------------
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
+}
+
+/// The detection loss.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LossConfig {
+    /// GaussianFocalLoss α (the exponent on (1 − p) and p).
+    pub focal_alpha: f64,
+    /// GaussianFocalLoss γ (the exponent on (1 − target) of negatives).
+    pub focal_gamma: f64,
+    pub heatmap_weight: f64,
+    /// L1 loss weight (0.25).
+    pub bbox_weight: f64,
+    /// Per-channel weights of the regression target (length = the head's code size).
+    pub code_weights: Vec<f64>,
+    /// Weight of the dense depth supervision (`depth_height_supervision`; BEVDepth uses 3).
+    /// 0 = off, the paper's default.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub depth_weight: f64,
+    /// Weight of the dense height supervision. 0 = off, the paper's default.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub height_weight: f64,
+}
+
+impl Default for LossConfig {
+    fn default() -> Self {
+        LossConfig {
+            focal_alpha: 2.0,
+            focal_gamma: 4.0,
+            heatmap_weight: 1.0,
+            bbox_weight: 0.25,
+            code_weights: vec![1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.5, 0.5],
+            depth_weight: 0.0,
+            height_weight: 0.0,
+        }
+    }
+}
+
+impl LossConfig {
+    pub(crate) fn validate(&self, code_size: usize) -> std::result::Result<(), ConfigError> {
+        in_range_f64("focal_alpha", self.focal_alpha, 0.0, 10.0)?;
+        in_range_f64("focal_gamma", self.focal_gamma, 0.0, 10.0)?;
+        in_range_f64("heatmap_weight", self.heatmap_weight, 0.0, 1e3)?;
+        in_range_f64("bbox_weight", self.bbox_weight, 0.0, 1e3)?;
+        in_range_f64("depth_weight", self.depth_weight, 0.0, 1e3)?;
+        in_range_f64("height_weight", self.height_weight, 0.0, 1e3)?;
+        if self.code_weights.len() != code_size {
+            return Err(ConfigError::new(
+                "code_weights",
+                format!("{:?}", self.code_weights),
+                format!(
+                    "{code_size} weights (reg 2, height 1, dim 3, rot 2{}), matching head.velocity",
+                    if code_size == 10 { ", vel 2" } else { "" }
+                ),
+            ));
+        }
+        for (i, w) in self.code_weights.iter().enumerate() {
+            in_range_f64(&format!("code_weights[{i}]"), *w, 0.0, 1e3)?;
+        }
+        Ok(())
+    }
+}
 
 /// The clamp of mmdet3d's `clip_sigmoid`.
 pub const CLIP_SIGMOID_EPS: f64 = 1e-4;

@@ -14,8 +14,49 @@
 //! its numpy original.
 
 use cobev_data::frames::EgoBox;
+use serde::{Deserialize, Serialize};
 
-use crate::config::{BoxConvention, DetectorConfig};
+use crate::vocabulary::{in_range, BoxConvention, ConfigError};
+
+// ---------------------------------------------------------------------------------------------
+// Config section (re-exported by `crate::config`)
+// ---------------------------------------------------------------------------------------------
+
+/// Heatmap and regression targets (`train_cfg`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TargetConfig {
+    /// Object slots per task and sample; boxes beyond are ignored.
+    pub max_objs: usize,
+    /// `min_overlap` of the CenterNet Gaussian radius.
+    pub gaussian_overlap: f64,
+    /// Smallest Gaussian radius, in target-map cells.
+    pub min_radius: usize,
+}
+
+impl Default for TargetConfig {
+    fn default() -> Self {
+        TargetConfig {
+            max_objs: 500,
+            gaussian_overlap: 0.1,
+            min_radius: 2,
+        }
+    }
+}
+
+impl TargetConfig {
+    pub(crate) fn validate(&self) -> std::result::Result<(), ConfigError> {
+        in_range("max_objs", self.max_objs, 1, 100_000)?;
+        if !(self.gaussian_overlap > 0.0 && self.gaussian_overlap < 1.0) {
+            return Err(ConfigError::new(
+                "gaussian_overlap",
+                self.gaussian_overlap.to_string(),
+                "a value in (0, 1)",
+            ));
+        }
+        in_range("min_radius", self.min_radius, 0, 64)
+    }
+}
 
 /// One ground-truth object of a sample, in the (bda-augmented) ego frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -86,26 +127,6 @@ pub struct TargetSpec {
 }
 
 impl TargetSpec {
-    pub fn from_config(cfg: &DetectorConfig) -> Self {
-        let (ny, nx) = cfg.bev_size();
-        let osf = cfg.head.out_size_factor;
-        let (x0, y0, cell) = cfg.bev_origin_and_cell();
-        TargetSpec {
-            x0: x0 as f32,
-            y0: y0 as f32,
-            voxel: [(cell / osf as f64) as f32; 2],
-            out_size_factor: osf,
-            map_w: nx,
-            map_h: ny,
-            task_sizes: cfg.head.tasks.iter().map(Vec::len).collect(),
-            max_objs: cfg.targets.max_objs,
-            gaussian_overlap: cfg.targets.gaussian_overlap as f32,
-            min_radius: cfg.targets.min_radius,
-            velocity: cfg.head.velocity,
-            convention: cfg.box_convention,
-        }
-    }
-
     pub fn code_size(&self) -> usize {
         if self.velocity {
             10
