@@ -67,6 +67,7 @@ def load_config(path):
                      for j in range(h['count'])],
         grid=grid, grid_dims=dims,
         backbone_depth=c.get('backbone', {}).get('depth', 50),
+        backbone_width=c.get('backbone', {}).get('width', 64),
         # as cobev: frozen stages only apply to pretrained weights
         frozen_stages=c.get('backbone', {}).get('frozen_stages', 0) if c.get('backbone', {}).get('pretrained') else -1,
         neck_strides=c['image_neck']['upsample_strides'], neck_out=c['image_neck']['out_channels'],
@@ -112,9 +113,21 @@ class BasicBlock(nn.Module):
 class ImageBackbone(nn.Module):
     """torchvision ResNet without avgpool / fc; returns the four stages."""
 
-    def __init__(self, depth):
+    def __init__(self, depth, width=64):
         super().__init__()
         m = getattr(torchvision.models, f'resnet{depth}')(weights=None)
+        if width != 64:
+            # cobev's `backbone.width`: the stem and every stage scaled by width / 64 (torchvision
+            # hard-codes 64, so the stages are rebuilt with its own _make_layer).
+            block = type(m.layer1[0])
+            blocks = [len(m.layer1), len(m.layer2), len(m.layer3), len(m.layer4)]
+            m.inplanes = width
+            m.conv1 = nn.Conv2d(3, width, 7, 2, 3, bias=False)
+            m.bn1 = nn.BatchNorm2d(width)
+            m.layer1 = m._make_layer(block, width, blocks[0])
+            m.layer2 = m._make_layer(block, 2 * width, blocks[1], stride=2)
+            m.layer3 = m._make_layer(block, 4 * width, blocks[2], stride=2)
+            m.layer4 = m._make_layer(block, 8 * width, blocks[3], stride=2)
         self.conv1, self.bn1, self.maxpool = m.conv1, m.bn1, m.maxpool
         self.layer1, self.layer2, self.layer3, self.layer4 = m.layer1, m.layer2, m.layer3, m.layer4
 
@@ -409,8 +422,9 @@ class Head(nn.Module):
 class Backbone(nn.Module):
     def __init__(self, cfg):
         super().__init__()
-        self.img_backbone = ImageBackbone(cfg['backbone_depth'])
+        self.img_backbone = ImageBackbone(cfg['backbone_depth'], cfg['backbone_width'])
         cins = [64, 128, 256, 512] if cfg['backbone_depth'] < 50 else [256, 512, 1024, 2048]
+        cins = [c * cfg['backbone_width'] // 64 for c in cins]
         self.img_neck = SECONDFPN(cins, cfg['neck_strides'], cfg['neck_out'])
         self.depth_height_net = DepthHeightNet(sum(cfg['neck_out']), cfg)
         if cfg['mode'] == 'hybrid' and cfg['fusion'] == 'cfs':
