@@ -272,7 +272,7 @@ pub fn import(input: &Path, opts: &ImportOptions, out: &Path) -> Result<ImportRe
         .collect::<serde_json::Map<_, _>>();
     drop(file);
     let weights = std::mem::take(&mut mapped.weights);
-    checkpoint::check_finite(
+    checkpoint::check_values(
         &weights
             .iter()
             .map(|(k, t)| (k.clone(), t.clone()))

@@ -418,7 +418,7 @@ pub fn load_bundle(dir: &Path) -> Result<Bundle> {
     let (vm, det) = crate::model::build(&model, 0)?;
     let wpath = dir.join(BUNDLE_WEIGHTS);
     let file = load_tensors(&wpath)?;
-    checkpoint::check_finite(&file, &wpath)?;
+    checkpoint::check_values(&file, &wpath)?;
     // Rebuild the checkpoint-shaped map: folded convs, unit-scale BatchNorms with the bias.
     let mut full: HashMap<String, Tensor> = file
         .iter()

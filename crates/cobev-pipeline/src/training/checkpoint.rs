@@ -461,6 +461,13 @@ pub fn set_vars_strict(
                 t.dims(),
                 data[*n].dims()
             )),
+            // An integer tensor would be converted without a word (a float written as I32
+            // bits is another number).
+            Some(t) if !t.dtype().is_float() => problems.push(format!(
+                "`{n}`: dtype {:?} in the file, the model's is {:?}",
+                t.dtype(),
+                data[*n].dtype()
+            )),
             Some(_) => {}
         }
     }
@@ -481,7 +488,7 @@ pub fn set_vars_strict(
             ),
         ));
     }
-    check_finite(tensors, source)?;
+    check_values(tensors, source)?;
     for n in names {
         let var = &data[n];
         let t = tensors[n].to_dtype(var.dtype())?.to_device(var.device())?;
@@ -490,40 +497,76 @@ pub fn set_vars_strict(
     Ok(())
 }
 
-/// NaN or Inf weights would run and detect nothing, without a word: an error naming the
-/// tensors that hold any.
-pub fn check_finite(tensors: &HashMap<String, Tensor>, source: &Path) -> Result<()> {
-    let mut names: Vec<&String> = tensors.keys().collect();
-    names.sort();
-    let mut bad = Vec::new();
-    for n in names {
-        let k = non_finite_count(&tensors[n])?;
-        if k > 0 {
-            bad.push(format!("`{n}` ({k} of {})", tensors[n].elem_count()));
-        }
-    }
-    if bad.is_empty() {
-        return Ok(());
-    }
-    let n = bad.len();
-    bad.truncate(10);
-    Err(PipelineError::checkpoint(
-        source,
-        format!(
-            "{n} weight tensor(s) hold NaN or Inf values: {}{}",
-            bad.join(", "),
-            if n > 10 { ", …" } else { "" }
-        ),
-    ))
+/// Largest |value| a weight file may hold. No trained weight, moment or BatchNorm statistic
+/// comes near it, and a weight of 1e38 — finite — overflows f32 in the first layer it touches:
+/// the network would run and detect nothing.
+pub const MAX_ABS_WEIGHT: f64 = 1e15;
+
+/// Whether the tensor `name` holds variances, which cannot be negative: a BatchNorm's
+/// `running_var` (a negative one makes `sqrt(var + eps)` NaN) or AdamW's second moment.
+fn is_variance(name: &str) -> bool {
+    name.ends_with(".running_var") || name.ends_with(".exp_avg_sq")
 }
 
-/// How many values of `t` are NaN or ±Inf.
-fn non_finite_count(t: &Tensor) -> Result<usize> {
-    let v = t
-        .flatten_all()?
-        .to_dtype(candle_core::DType::F64)?
-        .to_vec1::<f64>()?;
-    Ok(v.iter().filter(|x| !x.is_finite()).count())
+/// The values of a weight (or optimizer) file: NaN or Inf, magnitudes beyond
+/// [`MAX_ABS_WEIGHT`] and negative variances would all run and detect nothing, without a word.
+/// An error naming the tensors that hold any.
+pub fn check_values(tensors: &HashMap<String, Tensor>, source: &Path) -> Result<()> {
+    let mut names: Vec<&String> = tensors.keys().collect();
+    names.sort();
+    let (mut non_finite, mut huge, mut negative) = (Vec::new(), Vec::new(), Vec::new());
+    for n in names {
+        let v = tensors[n]
+            .flatten_all()?
+            .to_dtype(candle_core::DType::F64)?
+            .to_vec1::<f64>()?;
+        let of = |k: usize| format!("`{n}` ({k} of {})", v.len());
+        let k = v.iter().filter(|x| !x.is_finite()).count();
+        if k > 0 {
+            non_finite.push(of(k));
+        }
+        let k = v
+            .iter()
+            .filter(|x| x.abs() > MAX_ABS_WEIGHT && x.is_finite())
+            .count();
+        if k > 0 {
+            huge.push(of(k));
+        }
+        if is_variance(n) {
+            let k = v.iter().filter(|&&x| x < 0.0).count();
+            if k > 0 {
+                negative.push(of(k));
+            }
+        }
+    }
+    let list = |mut v: Vec<String>| {
+        let n = v.len();
+        v.truncate(10);
+        (
+            n,
+            format!("{}{}", v.join(", "), if n > 10 { ", …" } else { "" }),
+        )
+    };
+    let mut problems = Vec::new();
+    if !non_finite.is_empty() {
+        let (n, l) = list(non_finite);
+        problems.push(format!("{n} weight tensor(s) hold NaN or Inf values: {l}"));
+    }
+    if !huge.is_empty() {
+        let (n, l) = list(huge);
+        problems.push(format!(
+            "{n} weight tensor(s) hold values beyond ±{MAX_ABS_WEIGHT:e}: {l}"
+        ));
+    }
+    if !negative.is_empty() {
+        let (n, l) = list(negative);
+        problems.push(format!("{n} variance tensor(s) hold negative values: {l}"));
+    }
+    if problems.is_empty() {
+        Ok(())
+    } else {
+        Err(PipelineError::checkpoint(source, problems.join("; ")))
+    }
 }
 
 /// Restores the optimizer from checkpoint `dir` with state `state`.
@@ -539,6 +582,7 @@ pub fn load_optimizer(dir: &Path, state: &CheckpointState, opt: &mut AdamW) -> R
         ));
     }
     let tensors = load_tensors(&path)?;
+    check_values(&tensors, &path)?;
     opt.load_state(st, &tensors, &path)
 }
 
@@ -771,6 +815,71 @@ mod tests {
             .to_vec1::<f32>()
             .unwrap();
         assert_eq!(before, after, "nothing is set");
+    }
+
+    /// Finite but impossible values and integer tensors are refused too (issue 24): a weight of
+    /// 1e38, a negative BatchNorm variance or second moment, NaN moments, a tensor stored as
+    /// I32; and nothing is set.
+    #[test]
+    fn impossible_values_and_integer_tensors_are_refused() {
+        let src = Path::new("/x/model.safetensors");
+        let target = model(1);
+        let before = varmap_tensors(&target)["l1.weight"]
+            .to_vec2::<f32>()
+            .unwrap();
+        let with = |name: &str, t: Tensor| {
+            let mut m = varmap_tensors(&model(0));
+            m.insert(name.to_string(), t);
+            m
+        };
+        let mut w = vec![0.5f32; 12];
+        w[3] = 1e38;
+        let huge = with(
+            "l1.weight",
+            Tensor::from_vec(w, (3, 4), &Device::Cpu).unwrap(),
+        );
+        let e = set_vars_strict(&target, &huge, src)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("beyond")
+                && e.contains("`l1.weight` (1 of 12)")
+                && e.contains("/x/model.safetensors"),
+            "{e}"
+        );
+        let ints = with(
+            "l1.weight",
+            Tensor::zeros((3, 4), DType::U32, &Device::Cpu).unwrap(),
+        );
+        let e = set_vars_strict(&target, &ints, src)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("`l1.weight`: dtype U32"), "{e}");
+        let after = varmap_tensors(&target)["l1.weight"]
+            .to_vec2::<f32>()
+            .unwrap();
+        assert_eq!(before, after, "nothing is set");
+
+        let t = |v: Vec<f32>| Tensor::from_vec(v, 3, &Device::Cpu).unwrap();
+        for (name, v, needle) in [
+            ("bn.running_var", vec![1.0, -1.0, 1.0], "negative"),
+            ("l1.weight.exp_avg_sq", vec![0.0, -1e-9, 1.0], "negative"),
+            ("l1.weight.exp_avg", vec![f32::NAN, 0.0, 1.0], "NaN"),
+        ] {
+            let m: HashMap<String, Tensor> = [(name.to_string(), t(v))].into();
+            let e = check_values(&m, src).unwrap_err().to_string();
+            assert!(
+                e.contains(needle) && e.contains(&format!("`{name}` (1 of 3)")),
+                "{e}"
+            );
+        }
+        // A negative mean or first moment is a value like any other.
+        let m: HashMap<String, Tensor> = [
+            ("bn.running_mean".to_string(), t(vec![-3.0, 0.0, 1.0])),
+            ("l1.weight.exp_avg".to_string(), t(vec![-1.0, 0.0, 1.0])),
+        ]
+        .into();
+        check_values(&m, src).unwrap();
     }
 
     #[test]
