@@ -799,6 +799,25 @@ mod tests {
         assert_eq!(b16.info.dtype, "f16");
         let d16 = head_output_diff(&a, &b16.detector.forward(&batch, false).unwrap()).unwrap();
         assert!(d16.values().cloned().fold(0.0, f64::max) < 0.05, "{d16:?}");
+
+        // A tampered camera table (an index of 2^32 − 1, issue 24's input: it used to give 0
+        // detections) is refused, naming the table.
+        let tp = out.join(BUNDLE_TABLES);
+        let mut t = load_tensors(&tp).unwrap();
+        let mut idx: Vec<u32> = t["depth_index"].to_vec1().unwrap();
+        // (u32::MAX is also the table's "dropped" mark: change a point that lands in the grid.)
+        let kept = idx.iter().position(|&v| v != u32::MAX).unwrap();
+        idx[kept] = u32::MAX;
+        t.insert(
+            "depth_index".into(),
+            Tensor::new(idx.as_slice(), &Device::Cpu).unwrap(),
+        );
+        candle_core::safetensors::save(&t, &tp).unwrap();
+        let e = load_bundle(&out).err().unwrap().to_string();
+        assert!(
+            e.contains("depth_index") && e.contains("does not match") && e.contains(BUNDLE_TABLES),
+            "{e}"
+        );
     }
 
     #[test]
