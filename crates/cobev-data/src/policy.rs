@@ -242,6 +242,39 @@ pub fn check_pixels(vals: &[(&str, f64)]) -> Result<(), String> {
     Ok(())
 }
 
+/// The shape of a *ground-truth* object (a label row, not a prediction): a 3-D box with every
+/// dimension > 0 — unless all its 3-D fields are 0, Rope3D's mark of a 2-D-only row — and a 2-D
+/// box that is not inverted (`x2 ≥ x1`, `y2 ≥ y1`). A zero-size or inverted box could never be
+/// matched: the evaluation would count a miss that no detector can avoid.
+pub fn check_ground_truth_extent(
+    dims: [(&str, f64); 3],
+    loc: [(&str, f64); 3],
+    bbox: [(&str, f64); 4],
+) -> Result<(), String> {
+    let two_d_only = dims.iter().chain(&loc).all(|&(_, v)| v == 0.0);
+    if !two_d_only {
+        if let Some((name, v)) = dims.iter().find(|(_, v)| *v <= 0.0) {
+            return Err(format!(
+                "field `{name}`: {} m: a labelled 3-D box needs every dimension > 0 (a 2-D-only \
+                 row has all of its 3-D fields 0)",
+                num(*v)
+            ));
+        }
+    }
+    for (lo, hi) in [(bbox[0], bbox[2]), (bbox[1], bbox[3])] {
+        if hi.1 < lo.1 {
+            return Err(format!(
+                "field `{}`: {} px is less than `{}` = {} px: an inverted 2-D box",
+                hi.0,
+                num(hi.1),
+                lo.0,
+                num(lo.1)
+            ));
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

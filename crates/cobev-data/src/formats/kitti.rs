@@ -168,6 +168,22 @@ fn check_object(o: &KittiObject) -> std::result::Result<(), String> {
             &[],
         )?;
     }
+    if o.score.is_none() && !o.is_placeholder_3d() {
+        crate::policy::check_ground_truth_extent(
+            [("h", o.h), ("w", o.w), ("l", o.l)],
+            [
+                ("x", o.location[0]),
+                ("y", o.location[1]),
+                ("z", o.location[2]),
+            ],
+            [
+                ("x1", o.bbox[0]),
+                ("y1", o.bbox[1]),
+                ("x2", o.bbox[2]),
+                ("y2", o.bbox[3]),
+            ],
+        )?;
+    }
     crate::policy::check_angles(&[("alpha", o.alpha), ("ry", o.rotation_y)])?;
     crate::policy::check_pixels(&[
         ("x1", o.bbox[0]),

@@ -341,4 +341,60 @@ fn negative_or_absurd_label_values_name_file_line_and_field() {
     );
     write(&j, format!("[{}]", obj("1.5", "20")));
     assert_eq!(dair::read_objects(&j).unwrap().len(), 1);
+    // A zero-size 3-D box or an inverted 2-D box can never be matched (issue 24).
+    write(&j, format!("[{}, {}]", obj("1.5", "20"), obj("0", "20")));
+    has(
+        dair::read_objects(&j),
+        &[
+            "000007.json",
+            "object 1",
+            "3d_dimensions.h",
+            "every dimension > 0",
+        ],
+    );
+    write(
+        &j,
+        format!(
+            "[{}]",
+            obj("1.5", "20").replace(r#""xmax": 30"#, r#""xmax": -3"#)
+        ),
+    );
+    has(
+        dair::read_objects(&j),
+        &["object 0", "2d_box.xmax", "2d_box.xmin", "inverted"],
+    );
+}
+
+/// Ground-truth rows whose boxes no detector could match are errors naming the file and line;
+/// Rope3D's 2-D-only rows (every 3-D field 0) and predictions of any size stay accepted.
+#[test]
+fn zero_size_and_inverted_ground_truth_boxes() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("label_2/000005.txt");
+    let row = "car 0 0 4.6186 970.65 592.09 1233.72 874.64 1.0505 1.8402 4.3969 1.0406 1.8877 23.8995 4.6621";
+    write(&p, format!("{row}\n{}\n", row.replace("1.8402", "0")));
+    has(
+        kitti::read_labels(&p),
+        &["000005.txt:2", "field `w`", "every dimension > 0"],
+    );
+    write(
+        &p,
+        format!(
+            "{}\n",
+            row.replace("970.65 592.09 1233.72", "1233.72 592.09 970.65")
+        ),
+    );
+    has(
+        kitti::read_labels(&p),
+        &["000005.txt:1", "`x2`", "`x1`", "inverted"],
+    );
+    // The real Rope3D frame's 2-D-only rows, and a prediction of size 0.
+    write(
+        &p,
+        format!(
+            "trafficcone 0 0 0 1489.28415375 110.815971257 1502.10682403 132.689938202 0 0 0 0.0 0.0 0.0 0.0\n{} 0.9\n",
+            row.replace("1.0505 1.8402 4.3969", "0 0 0")
+        ),
+    );
+    assert_eq!(kitti::read_labels(&p).unwrap().len(), 2);
 }

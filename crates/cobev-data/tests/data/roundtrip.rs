@@ -443,7 +443,8 @@ proptest::proptest! {
     /// DAIR label JSON holds arbitrary f64 values bit-exactly (shortest round-trip printing and
     /// serde_json's `float_roundtrip` parsing): any bit pattern within the input policy's ranges
     /// (data-specs/README.md; values outside them are rejected at read time), subnormals and
-    /// zeros included. Each value is an arbitrary f64 wrapped into its field's range.
+    /// zeros included. Each value is an arbitrary f64 wrapped into its field's range (box
+    /// dimensions > 0, the 2-D box ordered).
     #[test]
     fn dair_label_floats_round_trip_bit_exact(
         raw in proptest::collection::vec(proptest::num::f64::NORMAL | proptest::num::f64::SUBNORMAL | proptest::num::f64::ZERO, 12),
@@ -456,9 +457,13 @@ proptest::proptest! {
             .enumerate()
             .map(|(i, (&v, b))| {
                 let v = if v.abs() <= b { v } else { v % b };
-                if (5..8).contains(&i) { v.abs() } else { v }
+                // A labelled box's dimensions are > 0 (the smallest subnormal stands in for 0).
+                if (5..8).contains(&i) { v.abs().max(f64::from_bits(1)) } else { v }
             })
             .collect();
+        // …and its 2-D box is not inverted.
+        let (x, y) = ((vals[1], vals[3]), (vals[2], vals[4]));
+        let bbox = [x.0.min(x.1), y.0.min(y.1), x.0.max(x.1), y.0.max(y.1)];
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("l.json");
         let o = DairObject {
@@ -466,7 +471,7 @@ proptest::proptest! {
             truncated_state: 2,
             occluded_state: 1,
             alpha: vals[0],
-            bbox: [vals[1], vals[2], vals[3], vals[4]],
+            bbox,
             h: vals[5],
             w: vals[6],
             l: vals[7],

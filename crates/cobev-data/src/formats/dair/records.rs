@@ -522,6 +522,26 @@ impl DairObject {
                 ("2d_box.ymax", o.bbox[3]),
             ])
         })
+        .and_then(|()| {
+            crate::policy::check_ground_truth_extent(
+                [
+                    ("3d_dimensions.h", o.h),
+                    ("3d_dimensions.w", o.w),
+                    ("3d_dimensions.l", o.l),
+                ],
+                [
+                    ("3d_location.x", o.location.x),
+                    ("3d_location.y", o.location.y),
+                    ("3d_location.z", o.location.z),
+                ],
+                [
+                    ("2d_box.xmin", o.bbox[0]),
+                    ("2d_box.ymin", o.bbox[1]),
+                    ("2d_box.xmax", o.bbox[2]),
+                    ("2d_box.ymax", o.bbox[3]),
+                ],
+            )
+        })
         .map_err(|e| {
             let e = e.strip_prefix("field ").unwrap_or(&e).to_string();
             DataError::invalid(at.path, format!("{}: field {e}", at.ctx))
