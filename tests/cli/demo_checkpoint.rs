@@ -28,7 +28,7 @@ fn repo() -> PathBuf {
 
 #[test]
 fn shipped_checkpoint_finds_most_near_cars_and_pedestrians_on_new_cameras() {
-    let cfg = DetectorConfig::from_json_file(repo().join("configs/cpu_r18.json")).unwrap();
+    let cfg = DetectorConfig::from_json_file(repo().join("configs/cpu_r18_w32.json")).unwrap();
     let ckpt = repo().join("assets/demo-checkpoint");
     let (_vm, det, _) = cobev_pipeline::model::from_checkpoint(&ckpt, &cfg).unwrap();
     let dir = tempfile::tempdir().unwrap();

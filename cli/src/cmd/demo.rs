@@ -16,8 +16,8 @@ use super::inspect;
 
 /// The CPU detector and its training recipe on the synthetic set (the files of `configs/`,
 /// embedded so the demo runs from any folder).
-const DEMO_MODEL: &str = include_str!("../../../configs/cpu_r18.json");
-const DEMO_TRAIN: &str = include_str!("../../../configs/train/cpu_r18_synth.json");
+const DEMO_MODEL: &str = include_str!("../../../configs/cpu_r18_w32.json");
+const DEMO_TRAIN: &str = include_str!("../../../configs/train/cpu_r18_synth_30min.json");
 
 /// Where the demo's starting checkpoint lives in the repository (see its README.md for the
 /// command that made it).
@@ -222,7 +222,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let adir = a.out.join("analysis");
     let mut analysis = Vec::new();
     for (stem, spec) in [("range", BinSpec::range()), ("height", BinSpec::height())] {
-        let r = analyze_run("cpu_r18", &eval.frames, &eval_cfg, &spec, Some(&heights))?;
+        let r = analyze_run(
+            "cpu_r18_w32",
+            &eval.frames,
+            &eval_cfg,
+            &spec,
+            Some(&heights),
+        )?;
         let (_, png) = write_analysis(&[r], &eval_cfg.classes, &sel, &adir, stem)?;
         analysis.push(png);
     }
