@@ -65,8 +65,9 @@ impl ConvKind for Forward {
     ) -> Result<(Vec<T>, Shape)> {
         Ok((kernels::forward(g, x, w, b)?, out_shape(g)))
     }
+    /// The transposed convolution (bias-free) of `dy` by `w` is exactly the grad-input kernel.
     fn grad_x(g: Geom, w: &Tensor, grad: &Tensor) -> Result<Tensor> {
-        grad.apply_op2_no_bwd(w, &GradInput(g))
+        grad.apply_op2_no_bwd(w, &ConvOp::<Transposed>::new(g))
     }
     fn grad_w(g: Geom, x: &Tensor, grad: &Tensor) -> Result<Tensor> {
         x.apply_op2_no_bwd(grad, &GradWeight(g))
@@ -196,31 +197,6 @@ impl<K: ConvKind> CustomOp3 for ConvOp<K> {
         let (dx, dw) = self.grads(x, w, grad)?;
         let db = b.track_op().then(|| channel_sum(grad)).transpose()?;
         Ok((dx, dw, db))
-    }
-}
-
-/// `(dy, w) ↦ dx` of the convolution; also the forward of the transposed one.
-struct GradInput(Geom);
-
-impl CustomOp2 for GradInput {
-    fn name(&self) -> &'static str {
-        "cobev-conv2d-grad-input"
-    }
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        dispatch!(s1, self.name(), |T| {
-            let dx = kernels::grad_input(
-                &self.0,
-                storage_slice::<T>(s1, l1, "conv: operand")?,
-                storage_slice::<T>(s2, l2, "conv: operand")?,
-            )?;
-            Ok((storage(dx), in_shape(&self.0)))
-        })
     }
 }
 
