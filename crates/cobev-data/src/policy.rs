@@ -242,24 +242,26 @@ pub fn check_pixels(vals: &[(&str, f64)]) -> Result<(), String> {
     Ok(())
 }
 
-/// The shape of a *ground-truth* object (a label row, not a prediction): a 3-D box with every
-/// dimension > 0 — unless all its 3-D fields are 0, Rope3D's mark of a 2-D-only row — and a 2-D
-/// box that is not inverted (`x2 ≥ x1`, `y2 ≥ y1`). A zero-size or inverted box could never be
-/// matched: the evaluation would count a miss that no detector can avoid.
+/// Whether a label row marks a 2-D-only annotation: every 3-D field (h, w, l, x, y, z) is 0, as
+/// Rope3D (and some exports) write objects annotated only in 2-D. Such rows are never 3-D boxes.
+pub fn is_2d_only(dims: [f64; 3], loc: [f64; 3]) -> bool {
+    dims.iter().chain(&loc).all(|&v| v == 0.0)
+}
+
+/// The shape of a *ground-truth* object (a label row, not a prediction): its 3-D box, when it
+/// has one (`None` for a [`is_2d_only`] row), with every dimension > 0, and a 2-D box that is not
+/// inverted (`x2 ≥ x1`, `y2 ≥ y1`). A zero-size or inverted box could never be matched: the
+/// evaluation would count a miss that no detector can avoid.
 pub fn check_ground_truth_extent(
-    dims: [(&str, f64); 3],
-    loc: [(&str, f64); 3],
+    dims: Option<[(&str, f64); 3]>,
     bbox: [(&str, f64); 4],
 ) -> Result<(), String> {
-    let two_d_only = dims.iter().chain(&loc).all(|&(_, v)| v == 0.0);
-    if !two_d_only {
-        if let Some((name, v)) = dims.iter().find(|(_, v)| *v <= 0.0) {
-            return Err(format!(
-                "field `{name}`: {} m: a labelled 3-D box needs every dimension > 0 (a 2-D-only \
-                 row has all of its 3-D fields 0)",
-                num(*v)
-            ));
-        }
+    if let Some((name, v)) = dims.iter().flatten().find(|(_, v)| *v <= 0.0) {
+        return Err(format!(
+            "field `{name}`: {} m: a labelled 3-D box needs every dimension > 0 (a 2-D-only row \
+             has all of its 3-D fields 0)",
+            num(*v)
+        ));
     }
     for (lo, hi) in [(bbox[0], bbox[2]), (bbox[1], bbox[3])] {
         if hi.1 < lo.1 {

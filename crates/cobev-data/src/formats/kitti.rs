@@ -44,7 +44,7 @@ impl KittiObject {
     /// Rope3D (and some exports) keep rows whose 3D fields are all zero: the object was only
     /// annotated in 2D. Such rows are never 3D boxes.
     pub fn is_2d_only(&self) -> bool {
-        self.h == 0.0 && self.w == 0.0 && self.l == 0.0 && self.location.iter().all(|&v| v == 0.0)
+        crate::policy::is_2d_only([self.h, self.w, self.l], self.location)
     }
 
     pub fn is_dontcare(&self) -> bool {
@@ -170,12 +170,7 @@ fn check_object(o: &KittiObject) -> std::result::Result<(), String> {
     }
     if o.score.is_none() && !o.is_placeholder_3d() {
         crate::policy::check_ground_truth_extent(
-            [("h", o.h), ("w", o.w), ("l", o.l)],
-            [
-                ("x", o.location[0]),
-                ("y", o.location[1]),
-                ("z", o.location[2]),
-            ],
+            (!o.is_2d_only()).then_some([("h", o.h), ("w", o.w), ("l", o.l)]),
             [
                 ("x1", o.bbox[0]),
                 ("y1", o.bbox[1]),

@@ -523,17 +523,13 @@ impl DairObject {
             ])
         })
         .and_then(|()| {
+            let loc = [o.location.x, o.location.y, o.location.z];
             crate::policy::check_ground_truth_extent(
-                [
+                (!crate::policy::is_2d_only([o.h, o.w, o.l], loc)).then_some([
                     ("3d_dimensions.h", o.h),
                     ("3d_dimensions.w", o.w),
                     ("3d_dimensions.l", o.l),
-                ],
-                [
-                    ("3d_location.x", o.location.x),
-                    ("3d_location.y", o.location.y),
-                    ("3d_location.z", o.location.z),
-                ],
+                ]),
                 [
                     ("2d_box.xmin", o.bbox[0]),
                     ("2d_box.ymin", o.bbox[1]),
