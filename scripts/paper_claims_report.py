@@ -9,6 +9,7 @@ difference smaller than the seed spread is called a tie.
 """
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -204,22 +205,20 @@ for factor, base, unit in [("focal", 0.2, ""), ("roll", 1.67, "°"), ("pitch", 1
 
 # 3. range and height
 w("## 3. Range and camera height (paper range-wise and height-wise figures)\n")
-for sub, what in [("near", "range, the 64 m grid"), ("height", "camera height, the 64 m grid"),
-                  ("far", "range, the far grid (102.4 m)")]:
-    d = os.path.join(runs, "range", sub)
-    pngs = [x for x in sorted(os.listdir(d)) if x.endswith(".png")] if os.path.isdir(d) else []
-    if pngs:
-        for p in pngs:
-            dst = os.path.join(figs, f"range-{sub}.png")
-            with open(os.path.join(d, p), "rb") as f_in, open(dst, "wb") as f_out:
-                f_out.write(f_in.read())
-            w(f"AP by {what}, first seed (`cobev analyze`):\n")
-            w(f"![{sub}]({os.path.relpath(dst, os.path.dirname(report) or '.')})\n")
-            txt = [x for x in os.listdir(d) if x.endswith(".txt")]
-            if txt:
-                w("```\n" + open(os.path.join(d, txt[0])).read().rstrip() + "\n```\n")
-    else:
+# `cobev analyze --by BY --out range/SUB` writes BY.png and BY.txt there.
+for sub, by, what in [("near", "range", "range, the 64 m grid"),
+                      ("height", "height", "camera height, the 64 m grid"),
+                      ("far", "range", "range, the far grid (102.4 m)")]:
+    src = os.path.join(runs, "range", sub, by)
+    if not os.path.exists(src + ".png"):
         w(f"AP by {what}: not run.\n")
+        continue
+    dst = os.path.join(figs, f"range-{sub}.png")
+    shutil.copyfile(src + ".png", dst)
+    w(f"AP by {what}, first seed (`cobev analyze`):\n")
+    w(f"![{sub}]({os.path.relpath(dst, os.path.dirname(report) or '.')})\n")
+    if os.path.exists(src + ".txt"):
+        w("```\n" + open(src + ".txt").read().rstrip() + "\n```\n")
 ceil = os.path.join(runs, "far", "ceiling-val.txt")
 if os.path.exists(ceil):
     w("The far config's geometric ceiling (val):\n")
