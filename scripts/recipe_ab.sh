@@ -9,7 +9,8 @@
 # points it at the benchmark set ($DATA, default data/synth-v2, made by
 # scripts/learning_benchmark.sh), trains it on both cores, evaluates the last checkpoint on the
 # first $LIMIT frames (default 1000) of val and heterologous, runs the error analysis on val,
-# and appends one line to $OUT/summary.tsv (default runs/ab). Extra train flags: $TRAIN_FLAGS.
+# and appends one line to $OUT/summary.tsv (default runs/ab). Extra train flags: $TRAIN_FLAGS;
+# ERRORS=0 skips the error analysis (a quick screen).
 set -euo pipefail
 # (a copy of this script may run from anywhere inside the repository)
 cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
@@ -40,8 +41,10 @@ for split in val heterologous; do
     "$COBEV" eval --checkpoint "$ckpt" --config "$run/train.json" --split "$split" \
         --limit "$LIMIT" --out "$run/eval-$split" --force > "$run/eval-$split.txt" 2> "$run/eval-$split.log"
 done
-"$COBEV" analyze --errors --checkpoint "$ckpt" --config "$run/train.json" --split val \
-    --limit "$LIMIT" --out "$run/errors" > "$run/errors.txt" 2> "$run/errors.log"
+if [ "${ERRORS:-1}" != 0 ]; then
+    "$COBEV" analyze --errors --checkpoint "$ckpt" --config "$run/train.json" --split val \
+        --limit "$LIMIT" --out "$run/errors" > "$run/errors.txt" 2> "$run/errors.log"
+fi
 python3 - "$run" "$name" "$train_s" "$ckpt" "$OUT/summary.tsv" "$*" <<'PY'
 import json, os, sys
 run, name, train_s, ckpt, out, patches = sys.argv[1:]

@@ -3,9 +3,15 @@
 //! A [`ClassMap`] folds raw dataset type names into the class names a step needs: KITTI-export
 //! names, the detector's training classes, or the evaluation classes. Lookup is
 //! case-insensitive; a name without an entry is dropped. Presets reproduce the reference tools;
-//! any map can be replaced by a JSON file `{"name": "...", "map": {"raw": "target", ...}}`.
+//! any map can be replaced by a JSON file
+//! `{"name": "...", "map": {"raw": "target", ...}, "ignore": ["raw", ...]}`.
+//!
+//! `ignore` lists the raw names the map drops on purpose: a preset ignores the rest of its
+//! dataset's vocabulary. Reading a dataset's labels ([`crate::sample::ClassList::classify`])
+//! refuses a name that is neither mapped nor ignored — a typo such as `"Car "` or a class of
+//! another dataset — instead of training without those objects.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -17,7 +23,26 @@ pub struct ClassMap {
     pub name: String,
     /// raw name (any case) → target name.
     pub map: BTreeMap<String, String>,
+    /// Raw names (lower case) the map drops on purpose.
+    #[serde(default, skip_serializing_if = "BTreeSet::is_empty")]
+    pub ignore: BTreeSet<String>,
 }
+
+/// The 10 nuScenes class names CoBEV/BEVHeight train on, in the reference's order (the order
+/// of the CenterPoint tasks, docs/architecture.md); also the vocabulary of the `*-eval` maps,
+/// which read predictions.
+pub const TRAINING_CLASSES: [&str; 10] = [
+    "car",
+    "truck",
+    "construction_vehicle",
+    "bus",
+    "trailer",
+    "barrier",
+    "motorcycle",
+    "bicycle",
+    "pedestrian",
+    "traffic_cone",
+];
 
 /// Names of the presets accepted by [`ClassMap::preset`].
 pub const PRESETS: [&str; 9] = [
@@ -32,18 +57,62 @@ pub const PRESETS: [&str; 9] = [
     "rope3d-eval",
 ];
 
-fn build(name: &str, groups: &[(&str, &[&str])]) -> ClassMap {
+/// A preset: `groups` (target, raw names) over a dataset's vocabulary, whose unmapped names
+/// are ignored.
+fn build(name: &str, vocabulary: &[&str], groups: &[(&str, &[&str])]) -> ClassMap {
     let mut map = BTreeMap::new();
     for (target, raws) in groups {
         for raw in *raws {
             map.insert(raw.to_ascii_lowercase(), target.to_string());
         }
     }
+    let ignore = vocabulary
+        .iter()
+        .map(|r| r.to_ascii_lowercase())
+        .filter(|r| !map.contains_key(r))
+        .collect();
     ClassMap {
         name: name.to_string(),
         map,
+        ignore,
     }
 }
+
+/// The raw DAIR-V2X-I types (the dataset's README lists ten; its converters also spell the
+/// cone `traffic_cone`), plus the names of KITTI exports of it (`DontCare`, `Misc`).
+const DAIR_VOCABULARY: &[&str] = &[
+    "car",
+    "truck",
+    "van",
+    "bus",
+    "pedestrian",
+    "cyclist",
+    "tricyclist",
+    "motorcyclist",
+    "barrowlist",
+    "trafficcone",
+    "traffic_cone",
+    "dontcare",
+    "misc",
+];
+
+/// The raw Rope3D types seen in its labels (no source lists all twelve of the paper).
+const ROPE3D_VOCABULARY: &[&str] = &[
+    "car",
+    "van",
+    "truck",
+    "bus",
+    "pedestrian",
+    "cyclist",
+    "motorcyclist",
+    "tricyclist",
+    "barrow",
+    "trafficcone",
+    "traffic_cone",
+    "unknown_unmovable",
+    "unknown_movable",
+    "dontcare",
+];
 
 /// The raw DAIR types `gen_info_dair` trains as `bicycle`.
 const DAIR_TRAIN_BICYCLE: &[&str] = &[
@@ -77,6 +146,7 @@ impl ClassMap {
             // the cyclist-like classes into Cyclist.
             "dair-kitti" => build(
                 name,
+                DAIR_VOCABULARY,
                 &[
                     ("Car", &["car", "truck", "van", "bus"]),
                     (
@@ -89,6 +159,7 @@ impl ClassMap {
             // The official DAIR-V2X converter with its default class merge.
             "dair-official-kitti" => build(
                 name,
+                DAIR_VOCABULARY,
                 &[
                     ("Car", &["car", "truck", "van", "bus"]),
                     ("Pedestrian", &["pedestrian"]),
@@ -103,6 +174,7 @@ impl ClassMap {
             // "traffic_cone" only, so raw "TrafficCone" would be dropped there; it is kept here.
             "dair-train" => build(
                 name,
+                DAIR_VOCABULARY,
                 &[
                     ("car", &["car", "van"]),
                     ("truck", &["truck"]),
@@ -116,6 +188,7 @@ impl ClassMap {
             // truck and bus as one class (Car), so a head can learn them as one.
             "dair-train-merged" => build(
                 name,
+                DAIR_VOCABULARY,
                 &[
                     ("car", &["car", "van", "truck", "bus"]),
                     ("bicycle", DAIR_TRAIN_BICYCLE),
@@ -126,6 +199,7 @@ impl ClassMap {
             // det_evaluators: nuScenes prediction names → DAIR-V2X-I evaluation classes.
             "dair-eval" => build(
                 name,
+                &TRAINING_CLASSES,
                 &[
                     ("Car", &["car", "van", "truck", "bus"]),
                     ("Pedestrian", &["pedestrian"]),
@@ -135,6 +209,7 @@ impl ClassMap {
             // rope2kitti.py: Big Vehicle is written as "Bus".
             "rope3d-kitti" => build(
                 name,
+                ROPE3D_VOCABULARY,
                 &[
                     ("Car", &["car", "van"]),
                     ("Bus", &["truck", "bus"]),
@@ -145,6 +220,7 @@ impl ClassMap {
             // The official Rope3D eval's convert_FineclsToCoarse.
             "rope3d-coarse" => build(
                 name,
+                ROPE3D_VOCABULARY,
                 &[
                     ("car", &["car", "van"]),
                     ("big_vehicle", &["bus", "truck"]),
@@ -155,6 +231,7 @@ impl ClassMap {
             // gen_info_rope3d: raw Rope3D types → nuScenes training names.
             "rope3d-train" => build(
                 name,
+                ROPE3D_VOCABULARY,
                 &[
                     ("car", &["car", "van"]),
                     ("truck", &["truck"]),
@@ -169,6 +246,7 @@ impl ClassMap {
             // det_evaluators for Rope3D: like DAIR, except truck and bus → Bus.
             "rope3d-eval" => build(
                 name,
+                &TRAINING_CLASSES,
                 &[
                     ("Car", &["car", "van"]),
                     ("Bus", &["truck", "bus"]),
@@ -190,6 +268,7 @@ impl ClassMap {
             .into_iter()
             .map(|(k, v)| (k.to_ascii_lowercase(), v))
             .collect();
+        m.ignore = m.ignore.iter().map(|k| k.to_ascii_lowercase()).collect();
         Ok(m)
     }
 
@@ -226,6 +305,12 @@ mod tests {
         let r = ClassMap::preset("rope3d-coarse").unwrap();
         assert_eq!(r.get("barrow"), Some("pedestrian"));
         assert_eq!(r.get("unknown_unmovable"), None);
+        assert!(r.ignore.contains("unknown_unmovable") && r.ignore.contains("trafficcone"));
+        assert!(
+            !r.ignore.contains("car"),
+            "a mapped name is not also ignored"
+        );
+        assert!(m.ignore.contains("trafficcone") && m.ignore.contains("dontcare"));
         assert_eq!(
             ClassMap::preset("rope3d-eval").unwrap().get("truck"),
             Some("Bus")

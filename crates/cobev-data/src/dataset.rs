@@ -104,14 +104,14 @@ impl Source {
         match self {
             Source::Dair(d) => {
                 let path = d.pointcloud_path(&s.id)?;
-                if !required && !path.is_file() {
+                if !required && !present(&path) {
                     return Ok(None);
                 }
                 Ok(Some(pcd::read_points(path)?))
             }
             Source::Kitti(d) => {
                 let path = d.velodyne_path(&s.id);
-                if !required && !path.is_file() {
+                if !required && !present(&path) {
                     return Ok(None);
                 }
                 Ok(Some(pcd::read_bin(path)?))
@@ -141,31 +141,63 @@ impl Source {
             },
             DepthSource::Lidar => Ok(self.lidar_points(s, true)?.map(from_lidar)),
             DepthSource::Auto => {
-                if let Some(p) = self.depth_map_path(&s.id).filter(|p| p.is_file()) {
+                if let Some(p) = self.depth_map_path(&s.id).filter(|p| present(p)) {
                     return Ok(Some(from_map(&p)?));
                 }
-                Ok(self.lidar_points(s, false)?.map(from_lidar))
+                let points = self.lidar_points(s, false)?.map(from_lidar);
+                if points.is_none() {
+                    warn_unsupervised(&s.id, self.root());
+                }
+                Ok(points)
             }
         }
     }
 }
 
+/// Whether anything is at `path`, be it a file, a folder, a FIFO or a dangling or looping
+/// symlink: an `auto` depth source reads what is there, so that a depth map or cloud that is
+/// not a readable file is an error naming it instead of a frame trained without supervision.
+fn present(path: &Path) -> bool {
+    path.symlink_metadata().is_ok()
+}
+
+/// Says once per process that a frame has neither a depth map nor a LiDAR cloud, so an
+/// `auto` depth source trains it without depth/height supervision.
+fn warn_unsupervised(id: &str, root: &Path) {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        tracing::warn!(
+            "{}: frame {id} has neither a depth map nor a LiDAR cloud; it trains without depth/height \
+             supervision (set `depth_points` to `depth-map` or `lidar` to make that an error; \
+             later frames like it are not reported)",
+            root.display()
+        )
+    });
+}
+
 fn load_dair(d: &DairDataset, id: &str, opts: &SampleOptions) -> Result<Sample> {
     let image = image_io::read_rgb(d.image_path(id)?)?;
     let calib = d.calib_for_image(id, image.dimensions())?;
+    let label_path = d.label_path(id, opts.dair_labels)?;
     let objects = d
         .objects(id, opts.dair_labels)?
         .into_iter()
-        .map(|o| SampleObject {
-            class_id: opts.classes.id(&o.kind),
-            ego_box: Some(o.ego_box()),
-            bbox: o.bbox,
-            truncated: o.truncated_state as f64,
-            occluded: o.occluded_state,
-            alpha: o.alpha,
-            class_raw: o.kind,
+        .enumerate()
+        .map(|(k, o)| {
+            Ok(SampleObject {
+                class_id: opts
+                    .classes
+                    .classify(&o.kind)
+                    .map_err(|e| DataError::invalid(&label_path, format!("object {k}: {e}")))?,
+                ego_box: Some(o.ego_box()),
+                bbox: o.bbox,
+                truncated: o.truncated_state as f64,
+                occluded: o.occluded_state,
+                alpha: o.alpha,
+                class_raw: o.kind,
+            })
         })
-        .collect();
+        .collect::<Result<_>>()?;
     let points = if opts.load_points {
         Some(pcd::read_points(d.pointcloud_path(id)?)?)
     } else {

@@ -28,6 +28,43 @@ pub enum DataError {
 
 pub type Result<T> = std::result::Result<T, DataError>;
 
+/// A parameter or config value outside its allowed range. `field` is the dotted path of the
+/// config key (`ida.random.resize_lim`, `head.tasks`), `allowed` says what would be accepted.
+/// The one field error of every config section: the augmentations' (`ParamError`) and the
+/// model's (`cobev_model::vocabulary::ConfigError`, the same type).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("invalid `{field}` = {value}: expected {allowed}")]
+pub struct ParamError {
+    pub field: String,
+    pub value: String,
+    pub allowed: String,
+}
+
+impl ParamError {
+    pub fn new(
+        field: impl Into<String>,
+        value: impl std::fmt::Display,
+        allowed: impl Into<String>,
+    ) -> Self {
+        ParamError {
+            field: field.into(),
+            value: value.to_string(),
+            allowed: allowed.into(),
+        }
+    }
+
+    /// Prepends a config section to the field path (`resize_lim` → `ida.resize_lim`).
+    pub fn within(mut self, section: &str) -> Self {
+        self.field = format!("{section}.{}", self.field);
+        self
+    }
+
+    /// The same error as a [`DataError`] about the config file it came from.
+    pub fn in_file(self, path: impl AsRef<Path>) -> DataError {
+        DataError::invalid(path, self.to_string())
+    }
+}
+
 impl DataError {
     pub fn io(path: impl AsRef<Path>, source: std::io::Error) -> Self {
         DataError::Io {

@@ -20,10 +20,12 @@ pub fn num(v: f64) -> String {
 pub const FOCAL_RANGE_PX: (f64, f64) = (1.0, 1e6);
 /// Principal point (pixels) when the image size is unknown.
 pub const PRINCIPAL_RANGE_PX: (f64, f64) = (-1e6, 1e6);
-/// Principal point relative to a known image size (w, h): cx ∈ [−w, 2w], cy ∈ [−h, 2h]. Wider
-/// than the image so crops and principal-point perturbations stay valid, narrow enough that
-/// intrinsics of another resolution (e.g. 1920×1080 K with a 192×108 image) are caught.
-pub const PRINCIPAL_SLACK: f64 = 1.0;
+/// Principal point relative to a known image size (w, h), checked when a dataset frame's
+/// calibration meets its image: cx ∈ [0.3 w, 0.7 w], cy ∈ [0.3 h, 0.7 h]. A camera's principal
+/// point lies near its image centre (DAIR-V2X-I, Rope3D and KITTI all within 0.46–0.51 of each
+/// side), so intrinsics written for another resolution are caught: a 1920×1080 K with a
+/// 192×108 image, or with an image twice or four times as wide and high (cx at 1/4 or 1/8).
+pub const PRINCIPAL_CENTRAL: (f64, f64) = (0.3, 0.7);
 /// Skew K[0][1] (pixels, absolute).
 pub const MAX_SKEW_PX: f64 = 1e6;
 /// Smallest accepted ratio of K's smallest to largest singular value.
@@ -146,8 +148,8 @@ pub fn check_intrinsics(k: &Matrix3<f64>, image_size: Option<(u32, u32)>) -> Res
         Some((w, h)) if w > 0 && h > 0 => {
             let r = |n: u32| {
                 (
-                    -PRINCIPAL_SLACK * n as f64,
-                    (1.0 + PRINCIPAL_SLACK) * n as f64,
+                    PRINCIPAL_CENTRAL.0 * n as f64,
+                    PRINCIPAL_CENTRAL.1 * n as f64,
                 )
             };
             [

@@ -14,20 +14,7 @@ use crate::classes::ClassMap;
 use crate::frames::Point;
 use crate::frames::{CameraCalib, EgoBox, GroundPlane};
 
-/// The 10 nuScenes class names CoBEV/BEVHeight train on, in the reference's order (the order
-/// of the CenterPoint tasks, architecture.md).
-pub const TRAINING_CLASSES: [&str; 10] = [
-    "car",
-    "truck",
-    "construction_vehicle",
-    "bus",
-    "trailer",
-    "barrier",
-    "motorcycle",
-    "bicycle",
-    "pedestrian",
-    "traffic_cone",
-];
+pub use crate::classes::TRAINING_CLASSES;
 
 /// A class map plus the ordered class list its targets index into: `id(raw)` is the position
 /// of `map.get(raw)` in `names`, `None` if the map drops the raw name or the target is not
@@ -58,6 +45,26 @@ impl ClassList {
     pub fn id(&self, raw: &str) -> Option<usize> {
         let target = self.map.get(raw)?;
         self.names.iter().position(|n| n == target)
+    }
+
+    /// [`Self::id`] of a raw name read from a label file: `Ok(None)` for a name the map
+    /// ignores (or maps to a class the list does not hold), an error for a name the map does
+    /// not know at all — a typo such as `"Car "`, or another dataset's class — which would
+    /// otherwise train without those objects, or with no positives at all.
+    pub fn classify(&self, raw: &str) -> std::result::Result<Option<usize>, String> {
+        if self.map.get(raw).is_none() && !self.map.ignore.contains(&raw.to_ascii_lowercase()) {
+            let mut known: Vec<&str> = self.map.map.keys().map(String::as_str).collect();
+            known.extend(self.map.ignore.iter().map(String::as_str));
+            known.sort_unstable();
+            return Err(format!(
+                "class `{raw}` is not a name of the class map `{}` (it knows {}, any case); \
+                 fix the label, or give the dataset a `class_map` JSON file that maps the name \
+                 or lists it under `ignore`",
+                self.map.name,
+                known.join(", ")
+            ));
+        }
+        Ok(self.id(raw))
     }
 
     pub fn name(&self, id: usize) -> Option<&str> {

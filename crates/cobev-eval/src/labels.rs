@@ -217,10 +217,11 @@ fn txt_stems(dir: &Path) -> Result<Vec<String>> {
         let entry = entry.map_err(|e| DataError::io(dir, e))?;
         let name = entry.file_name();
         let Some(name) = name.to_str() else { continue };
+        // Every `*.txt` entry is a frame, whatever it is: a folder, FIFO or looping link
+        // under a label's name is then an error naming it when it is read, not a frame
+        // silently left out of the metric.
         if let Some(stem) = name.strip_suffix(".txt") {
-            if entry.path().is_file() {
-                out.push(stem.to_string());
-            }
+            out.push(stem.to_string());
         }
     }
     out.sort();

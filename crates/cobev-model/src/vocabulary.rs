@@ -3,46 +3,12 @@
 //! outside its range, the range checks, and which of the paper and the reference code a
 //! component follows.
 
-use std::fmt;
-use std::path::Path;
-
-use cobev_data::DataError;
 use serde::{Deserialize, Serialize};
 
 /// A config value outside its allowed range: `field` is the dotted path of the key
-/// (`head.tasks`, `frustum.depth.step`), `allowed` says what would be accepted.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("invalid `{field}` = {value}: expected {allowed}")]
-pub struct ConfigError {
-    pub field: String,
-    pub value: String,
-    pub allowed: String,
-}
-
-impl ConfigError {
-    pub fn new(
-        field: impl Into<String>,
-        value: impl fmt::Display,
-        allowed: impl Into<String>,
-    ) -> Self {
-        ConfigError {
-            field: field.into(),
-            value: value.to_string(),
-            allowed: allowed.into(),
-        }
-    }
-
-    /// Prepends a section to the field path (`tasks` → `head.tasks`).
-    pub fn within(mut self, section: &str) -> Self {
-        self.field = format!("{section}.{}", self.field);
-        self
-    }
-
-    /// The same error as a [`DataError`] about the config file it came from.
-    pub fn in_file(self, path: impl AsRef<Path>) -> DataError {
-        DataError::invalid(path, self.to_string())
-    }
-}
+/// (`head.tasks`, `frustum.depth.step`), `allowed` says what would be accepted. The data
+/// crate's field error, so every config section reports alike.
+pub use cobev_data::error::ParamError as ConfigError;
 
 /// Where the paper and the reference code differ, which one a component follows. The paper is
 /// the default; the reference variant exists for parity with `tests/fixtures/reference` and

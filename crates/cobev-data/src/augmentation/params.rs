@@ -2,45 +2,10 @@
 //! its range, the range checks, and the seeding scheme of their random draws (one independent
 //! stream per sample and augmentation).
 
-use crate::error::DataError;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::path::Path;
 
-/// A parameter or config value outside its allowed range. `field` is the dotted path of the
-/// config key (`ida.random.resize_lim`), `allowed` says what would be accepted.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("invalid `{field}` = {value}: expected {allowed}")]
-pub struct ParamError {
-    pub field: String,
-    pub value: String,
-    pub allowed: String,
-}
-
-impl ParamError {
-    pub fn new(
-        field: impl Into<String>,
-        value: impl Into<String>,
-        allowed: impl Into<String>,
-    ) -> Self {
-        ParamError {
-            field: field.into(),
-            value: value.into(),
-            allowed: allowed.into(),
-        }
-    }
-
-    /// Prepends a config section to the field path (`resize_lim` → `ida.resize_lim`).
-    pub fn within(mut self, section: &str) -> Self {
-        self.field = format!("{section}.{}", self.field);
-        self
-    }
-
-    /// The same error as a [`DataError`] about the config file it came from.
-    pub fn in_file(self, path: impl AsRef<Path>) -> DataError {
-        DataError::invalid(path, self.to_string())
-    }
-}
+pub use crate::error::ParamError;
 
 /// `lo ≤ v[0] ≤ v[1] ≤ hi` (with `lo` excluded when `open_lo`), all finite.
 pub(crate) fn check_range(

@@ -26,7 +26,7 @@ use crate::error::{write_atomic, DataError, Result};
 use crate::formats::image_io;
 use crate::formats::kitti::{self, KittiCalib, KittiObject, Precision};
 use crate::formats::pcd;
-use crate::formats::rope3d::{kitti_row_to_object, read_denorm, write_denorm};
+use crate::formats::rope3d::{kitti_rows_to_objects, read_denorm, write_denorm};
 use crate::frames::Point;
 use crate::frames::{rigid, rigid_inverse, CameraCalib, GroundPlane, Mat4};
 use crate::sample::{ClassList, Sample};
@@ -227,11 +227,8 @@ impl KittiLayout {
         let image = image_io::read_rgb(self.image_path(id))?;
         let calib = self.calib_for_image(id, image.dimensions())?;
         let ground = self.denorm(id)?.unwrap_or_else(|| calib.ground());
-        let objects = self
-            .labels(id)?
-            .into_iter()
-            .map(|o| kitti_row_to_object(o, &calib, classes))
-            .collect();
+        let objects =
+            kitti_rows_to_objects(self.labels(id)?, &calib, classes, &self.label_path(id))?;
         let vp = self.velodyne_path(id);
         let points = if load_points && vp.is_file() {
             Some(pcd::read_bin(vp)?)

@@ -637,11 +637,12 @@ impl Rope3dDataset {
             cam2ego: ground.cam2ego(),
             image_size: image.dimensions(),
         };
-        let objects = self
-            .labels(token)?
-            .into_iter()
-            .map(|o| kitti_row_to_object(o, &calib, classes))
-            .collect();
+        let objects = kitti_rows_to_objects(
+            self.labels(token)?,
+            &calib,
+            classes,
+            &self.label_path(token)?,
+        )?;
         Ok(Sample {
             id: token.to_string(),
             image,
@@ -654,21 +655,31 @@ impl Rope3dDataset {
     }
 }
 
-/// A KITTI-style camera-frame row as a sample object (shared by Rope3D and KITTI exports).
-pub(crate) fn kitti_row_to_object(
-    o: KittiObject,
+/// KITTI-style camera-frame rows (of the label file `path`) as sample objects (shared by
+/// Rope3D and KITTI exports). A class name the map does not know is an error naming the file
+/// and the row (counted from 1, blank lines skipped).
+pub(crate) fn kitti_rows_to_objects(
+    rows: Vec<KittiObject>,
     calib: &CameraCalib,
     classes: &ClassList,
-) -> SampleObject {
-    SampleObject {
-        class_id: classes.id(&o.kind),
-        ego_box: o.cam_box().map(|b| b.to_ego(calib)),
-        bbox: o.bbox,
-        truncated: o.truncated,
-        occluded: o.occluded,
-        alpha: wrap_angle(o.alpha),
-        class_raw: o.kind,
-    }
+    path: &Path,
+) -> Result<Vec<SampleObject>> {
+    rows.into_iter()
+        .enumerate()
+        .map(|(k, o)| {
+            Ok(SampleObject {
+                class_id: classes
+                    .classify(&o.kind)
+                    .map_err(|e| DataError::invalid(path, format!("row {}: {e}", k + 1)))?,
+                ego_box: o.cam_box().map(|b| b.to_ego(calib)),
+                bbox: o.bbox,
+                truncated: o.truncated,
+                occluded: o.occluded,
+                alpha: wrap_angle(o.alpha),
+                class_raw: o.kind,
+            })
+        })
+        .collect()
 }
 
 /// Writes a token list (one per line).

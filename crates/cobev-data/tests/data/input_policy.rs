@@ -12,26 +12,9 @@ use cobev_data::formats::kitti_layout::{read_id_list, KittiLayout};
 use cobev_data::formats::pcd;
 use cobev_data::formats::rope3d;
 
-const ROW: &str =
-    "car 0 0 4.6186 970.65 592.09 1233.72 874.64 1.0505 1.8402 4.3969 1.0406 1.8877 23.8995 4.6621";
+use crate::{has, write, ROW};
+
 const P2: &str = "P2: 2181.246 0 958.213 0 0 2176.518 542.871 0 0 0 1 0\n";
-
-fn write(p: &Path, s: impl AsRef<[u8]>) {
-    std::fs::create_dir_all(p.parent().unwrap()).unwrap();
-    std::fs::write(p, s).unwrap();
-}
-
-/// Asserts that `r` is an error whose message contains every needle.
-fn has<T>(r: cobev_data::Result<T>, needles: &[&str]) -> String {
-    let Err(e) = r else {
-        panic!("expected an error mentioning {needles:?}, got Ok");
-    };
-    let m = e.to_string();
-    for n in needles {
-        assert!(m.contains(n), "`{n}` missing from: {m}");
-    }
-    m
-}
 
 // --- intrinsics ------------------------------------------------------------------------------
 
@@ -94,6 +77,13 @@ fn principal_point_must_fit_the_image() {
         &["tok.txt", "cx = 958.213", "192×108"],
     );
     rope3d::read_k_for_image(&p, (1920, 1080)).unwrap();
+    // The image two and four times as wide and high as the K describes (issue 24).
+    for (w, h) in [(3840, 2160), (7680, 4320)] {
+        has(
+            rope3d::read_k_for_image(&p, (w, h)),
+            &["tok.txt", "cx = 958.213", &format!("{w}×{h}")],
+        );
+    }
     // A KITTI export: the calib with a wrong image size.
     let root = dir.path().join("kitti");
     write(

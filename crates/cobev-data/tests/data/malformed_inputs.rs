@@ -10,24 +10,7 @@ use cobev_data::formats::kitti_layout::KittiLayout;
 use cobev_data::formats::pcd;
 use cobev_data::formats::rope3d::{self, Rope3dDataset};
 
-const ROW: &str =
-    "car 0 0 4.6186 970.65 592.09 1233.72 874.64 1.0505 1.8402 4.3969 1.0406 1.8877 23.8995 4.6621";
-
-fn write(p: &Path, s: impl AsRef<[u8]>) {
-    std::fs::create_dir_all(p.parent().unwrap()).unwrap();
-    std::fs::write(p, s).unwrap();
-}
-
-/// Asserts that `r` is an error whose message contains every needle.
-fn has<T>(r: cobev_data::Result<T>, needles: &[&str]) {
-    let Err(e) = r else {
-        panic!("expected an error mentioning {needles:?}, got Ok");
-    };
-    let m = e.to_string();
-    for n in needles {
-        assert!(m.contains(n), "`{n}` missing from: {m}");
-    }
-}
+use crate::{has, write, ROW};
 
 #[test]
 fn truncated_label_line() {
@@ -389,4 +372,162 @@ fn configs_must_be_json_objects_and_class_lists_sets() {
     );
     assert!(cobev_data::dataset::check_class_list(&[]).is_err());
     assert!(cobev_data::dataset::check_class_list(&classes(&["car", "pedestrian"])).is_ok());
+}
+
+/// Writes a one-frame DAIR-V2X-I layout (frame `000001`, a 64×36 image) whose camera labels
+/// have the given class names.
+fn write_dair_frame(root: &Path, kinds: &[&str]) {
+    use cobev_data::formats::dair::{DairFrameFiles, DairObject};
+    use cobev_data::frames::{CameraCalib, EgoBox, Vec3};
+    let calib = CameraCalib::roadside(
+        nalgebra::Matrix3::new(72.8, 0.0, 31.4, 0.0, 77.6, 18.1, 0.0, 0.0, 1.0),
+        (64, 36),
+        Vec3::new(0.1, 0.3, 5.9),
+        1.7f64.to_radians(),
+        11.0f64.to_radians(),
+        0.0,
+    );
+    let b = EgoBox {
+        center: Vec3::new(30.0, 1.0, -1.1),
+        l: 4.4,
+        w: 1.8,
+        h: 1.5,
+        yaw: 0.3,
+    };
+    let objs = kinds
+        .iter()
+        .map(|k| DairObject::from_ego_box(k, &b, [10.0, 10.0, 20.0, 20.0], 0.1))
+        .collect();
+    let f = DairFrameFiles::standard("000001", &calib, objs);
+    f.write(root).unwrap();
+    dair::write_data_info(root.join(dair::DATA_INFO), std::slice::from_ref(&f.record)).unwrap();
+    image_io::write_rgb(
+        root.join(&f.record.image_path),
+        &image::RgbImage::new(64, 36),
+    )
+    .unwrap();
+}
+
+/// A class name the dataset's class map neither maps nor ignores (a typo such as `"Car "`, or
+/// a class of another dataset) is an error naming the label file and the object, not an
+/// object silently dropped from training (issue 24). Names the map ignores on purpose stay
+/// dropped.
+#[test]
+fn unknown_class_names_in_labels_are_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let write_frame = |kinds: &[&str]| write_dair_frame(root, kinds);
+    let load = || Dataset::open(&DatasetSpec::new(DatasetFormat::Dair, root, "all"))?.load(0);
+    write_frame(&["Car", "TrafficCone", "Pedestrian"]);
+    let s = load().unwrap();
+    let ids: Vec<Option<usize>> = s.objects.iter().map(|o| o.class_id).collect();
+    assert_eq!(
+        ids,
+        [Some(0), Some(9), Some(8)],
+        "dair-train over the nuScenes names"
+    );
+    for bad in ["Car ", "Dragon"] {
+        write_frame(&["Car", bad]);
+        has(
+            load(),
+            &[
+                "label/camera/000001.json",
+                "object 1",
+                &format!("class `{bad}`"),
+                "`dair-train`",
+                "ignore",
+            ],
+        );
+    }
+
+    // A KITTI-row layout (Rope3D): the error names the row; the map's own ignores pass.
+    let rope = root.join("rope");
+    let row = |kind: &str| ROW.replacen("car", kind, 1);
+    write(
+        &rope.join("label_2/tok.txt"),
+        format!("{}\n{}\n", row("unknown_unmovable"), row("car")),
+    );
+    write(
+        &rope.join("calib/tok.txt"),
+        "P2: 2000 0 960 0 0 2000 540 0 0 0 1 0",
+    );
+    write(&rope.join("denorm/tok.txt"), "0 -1 0 6");
+    image_io::write_rgb(
+        rope.join("image_2/tok.jpg"),
+        &image::RgbImage::new(1920, 1080),
+    )
+    .unwrap();
+    let rope_ds = || Dataset::open(&DatasetSpec::new(DatasetFormat::Rope3d, &rope, "all"));
+    let s = rope_ds().unwrap().load(0).unwrap();
+    assert_eq!(s.objects[0].class_id, None);
+    assert_eq!(s.objects[1].class_id, Some(0));
+    write(
+        &rope.join("label_2/tok.txt"),
+        format!("{}\n{}\n", row("car"), row("Dragon")),
+    );
+    has(
+        rope_ds().unwrap().load(0),
+        &[
+            "label_2/tok.txt",
+            "row 2",
+            "class `Dragon`",
+            "`rope3d-train`",
+        ],
+    );
+
+    // A JSON map may ignore names of its own.
+    let map = root.join("map.json");
+    write(
+        &map,
+        r#"{"name": "mine", "map": {"Car": "car"}, "ignore": ["DRAGON"]}"#,
+    );
+    let mut spec = DatasetSpec::new(DatasetFormat::Rope3d, &rope, "all");
+    spec.class_map = Some(map.display().to_string());
+    let s = Dataset::open(&spec).unwrap().load(0).unwrap();
+    assert_eq!(s.objects[0].class_id, Some(0));
+    assert_eq!(s.objects[1].class_id, None);
+}
+
+/// With the lifting supervised, a depth map or LiDAR cloud that is there but not a readable
+/// file is an error naming it, not a frame trained without supervision (issue 24).
+#[cfg(unix)]
+#[test]
+fn unreadable_depth_supervision_is_an_error_naming_the_file() {
+    use cobev_data::sample::DepthSource;
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    write_dair_frame(root, &["Car"]);
+    let load = |src: DepthSource| {
+        let mut spec = DatasetSpec::new(DatasetFormat::Dair, root, "all");
+        spec.depth_points = src;
+        let ds = Dataset::open(&spec).unwrap();
+        within_20s(move || ds.load(0).map(|s| s.depth_points.map(|p| p.len())))
+    };
+    // Neither a depth map nor a cloud: `auto` trains without (and warns), `lidar` refuses.
+    assert_eq!(load(DepthSource::Auto).unwrap(), None);
+    has(load(DepthSource::Lidar), &["velodyne/000001.pcd"]);
+    has(load(DepthSource::DepthMap), &["depth/000001.png"]);
+    let map = root.join("depth/000001.png");
+    std::fs::create_dir_all(root.join("depth")).unwrap();
+    let make: [(&str, &dyn Fn()); 4] = [
+        ("folder", &|| std::fs::create_dir(&map).unwrap()),
+        ("FIFO", &|| cobev_testkit::mkfifo(&map)),
+        ("character device", &|| {
+            std::os::unix::fs::symlink("/dev/zero", &map).unwrap()
+        }),
+        ("000001.png", &|| {
+            std::os::unix::fs::symlink(&map, &map).unwrap()
+        }),
+    ];
+    for (why, make) in make {
+        make();
+        for src in [DepthSource::Auto, DepthSource::DepthMap] {
+            has(load(src), &["depth/000001.png", why]);
+        }
+        if map.is_dir() {
+            std::fs::remove_dir(&map).unwrap();
+        } else {
+            std::fs::remove_file(&map).unwrap();
+        }
+    }
 }

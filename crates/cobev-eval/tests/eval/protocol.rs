@@ -335,3 +335,56 @@ fn json_schema_fields() {
     assert_eq!(back, EvalConfig::dair_v2x_i());
     assert!(r.table().contains("Car AP@0.70, 0.50, 0.50:"));
 }
+
+/// A GT or prediction "file" that is a folder, a FIFO or a looping link is an error naming it,
+/// never a frame silently left out of the metric or a hang (issue 24).
+#[cfg(unix)]
+#[test]
+fn special_files_under_a_label_name_are_errors_naming_them() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (gt, pred) = (tmp.path().join("gt"), tmp.path().join("pred"));
+    for f in &perfect_frames(3) {
+        write(&gt, &f.id, &format_labels(&f.gt, Precision::Shortest));
+        write(&pred, &f.id, &format_labels(&f.pred, Precision::Shortest));
+    }
+    let spec = FolderSpec {
+        gt: gt.clone(),
+        pred: pred.clone(),
+        denorm: None,
+        calib: None,
+        ids_from: IdsFrom::Gt,
+    };
+    assert_eq!(load_folders(&spec, &|| {}).unwrap().frames.len(), 3);
+    for dir in [&gt, &pred] {
+        // In place of frame 000001's file, which the other folder has too.
+        let bad = dir.join("000001.txt");
+        let kept = std::fs::read(&bad).unwrap();
+        let makers: [(&str, &dyn Fn()); 3] = [
+            ("folder", &|| std::fs::create_dir(&bad).unwrap()),
+            ("FIFO", &|| cobev_testkit::mkfifo(&bad)),
+            ("000001.txt", &|| {
+                std::os::unix::fs::symlink(&bad, &bad).unwrap()
+            }),
+        ];
+        std::fs::remove_file(&bad).unwrap();
+        for (why, make) in makers {
+            make();
+            let (tx, rx) = std::sync::mpsc::channel();
+            let s = spec.clone();
+            std::thread::spawn(move || {
+                let _ = tx.send(load_folders(&s, &|| {}).map(|set| set.frames.len()));
+            });
+            let r = rx
+                .recv_timeout(std::time::Duration::from_secs(20))
+                .expect("the loader hung on a special file");
+            let e = r.expect_err("a special file must be an error").to_string();
+            assert!(e.contains("000001.txt") && e.contains(why), "{why}: {e}");
+            if bad.is_dir() {
+                std::fs::remove_dir(&bad).unwrap();
+            } else {
+                std::fs::remove_file(&bad).unwrap();
+            }
+        }
+        std::fs::write(&bad, kept).unwrap();
+    }
+}
