@@ -113,7 +113,7 @@ w = out.append
 w("# The paper's claims, measured (issue 23)\n")
 w("Made by `scripts/paper_claims.sh` (the command below) on the learning benchmark's synthetic set "
   "(`data/synth-v2`, 30 intersections × 200 frames, seed 2026), with the 30-minute recipe "
-  "(`configs/train/cpu_r18_synth_30min.json`: `cpu_r18_w32`, `--minutes` per run on both cores). "
+  "(`configs/train/cpu_r18_synth_30min.json`: `cpu_r18_30min`, `--minutes` per run on both cores). "
   "Loose AP3D|R40 moderate (DAIR-V2X-I protocol), first frames of each split as the command says. "
   "± is half the range over the seeds; a gap inside it is a tie. Rows with one seed are screens.\n")
 w(f"```sh\n{command}\n```\n")
