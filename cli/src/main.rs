@@ -52,7 +52,8 @@ enum Command {
     Ceiling(cmd::ceiling::Args),
     /// Print the class mappings of the DAIR-V2X-I and Rope3D benchmarks.
     Classes(cmd::classes::Args),
-    /// The main job: synthetic set, a few minutes of training, evaluation, overlays, analyses.
+    /// The main job: synthetic set, evaluation of the shipped checkpoint (seconds;
+    /// `--train-minutes` fine-tunes it first), overlays, analyses.
     Demo(cmd::demo::Args),
     /// Check a compute device (--device cuda) against the CPU kernels: every op, a training
     /// step of each config, timings.

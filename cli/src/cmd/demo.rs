@@ -27,8 +27,8 @@ fn bundled_checkpoint() -> PathBuf {
 
 /// The main job on the embedded synthetic dataset: generate the set, inspect a few frames,
 /// evaluate the shipped checkpoint of the CPU config (trained on another synthetic set, so
-/// every camera here is new to it) or train it for a few minutes, evaluate on the val split,
-/// draw the detections and the range/height analyses, and print where everything went.
+/// every camera here is new to it; fine-tuned first for `--train-minutes` if asked) on the val
+/// split, draw the detections and the range/height analyses, and print where everything went.
 #[derive(clap::Args)]
 pub struct Args {
     #[command(flatten)]
