@@ -179,16 +179,16 @@ fn load_dair(d: &DairDataset, id: &str, opts: &SampleOptions) -> Result<Sample> 
     let image = image_io::read_rgb(d.image_path(id)?)?;
     let calib = d.calib_for_image(id, image.dimensions())?;
     let label_path = d.label_path(id, opts.dair_labels)?;
-    let objects = d
-        .objects(id, opts.dair_labels)?
+    let objects = crate::formats::dair::read_objects(&label_path)?
         .into_iter()
         .enumerate()
         .map(|(k, o)| {
             Ok(SampleObject {
-                class_id: opts
-                    .classes
-                    .classify(&o.kind)
-                    .map_err(|e| DataError::invalid(&label_path, format!("object {k}: {e}")))?,
+                class_id: opts.classes.classify(
+                    &o.kind,
+                    &label_path,
+                    format_args!("object {k}"),
+                )?,
                 ego_box: Some(o.ego_box()),
                 bbox: o.bbox,
                 truncated: o.truncated_state as f64,

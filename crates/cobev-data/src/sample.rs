@@ -47,21 +47,30 @@ impl ClassList {
         self.names.iter().position(|n| n == target)
     }
 
-    /// [`Self::id`] of a raw name read from a label file: `Ok(None)` for a name the map
-    /// ignores (or maps to a class the list does not hold), an error for a name the map does
-    /// not know at all — a typo such as `"Car "`, or another dataset's class — which would
-    /// otherwise train without those objects, or with no positives at all.
-    pub fn classify(&self, raw: &str) -> std::result::Result<Option<usize>, String> {
+    /// [`Self::id`] of a raw name read from the label file `path` (`place`: the object or row
+    /// there): `Ok(None)` for a name the map ignores (or maps to a class the list does not
+    /// hold), an error naming file, place and map for a name the map does not know at all — a
+    /// typo such as `"Car "`, or another dataset's class — which would otherwise train without
+    /// those objects, or with no positives at all.
+    pub fn classify(
+        &self,
+        raw: &str,
+        path: &std::path::Path,
+        place: impl std::fmt::Display,
+    ) -> crate::error::Result<Option<usize>> {
         if self.map.get(raw).is_none() && !self.map.ignore.contains(&raw.to_ascii_lowercase()) {
             let mut known: Vec<&str> = self.map.map.keys().map(String::as_str).collect();
             known.extend(self.map.ignore.iter().map(String::as_str));
             known.sort_unstable();
-            return Err(format!(
-                "class `{raw}` is not a name of the class map `{}` (it knows {}, any case); \
+            return Err(crate::error::DataError::invalid(
+                path,
+                format!(
+                "{place}: class `{raw}` is not a name of the class map `{}` (it knows {}, any case); \
                  fix the label, or give the dataset a `class_map` JSON file that maps the name \
                  or lists it under `ignore`",
                 self.map.name,
                 known.join(", ")
+            ),
             ));
         }
         Ok(self.id(raw))

@@ -227,8 +227,13 @@ impl KittiLayout {
         let image = image_io::read_rgb(self.image_path(id))?;
         let calib = self.calib_for_image(id, image.dimensions())?;
         let ground = self.denorm(id)?.unwrap_or_else(|| calib.ground());
-        let objects =
-            kitti_rows_to_objects(self.labels(id)?, &calib, classes, &self.label_path(id))?;
+        let label_path = self.label_path(id);
+        let objects = kitti_rows_to_objects(
+            kitti::read_labels(&label_path)?,
+            &calib,
+            classes,
+            &label_path,
+        )?;
         let vp = self.velodyne_path(id);
         let points = if load_points && vp.is_file() {
             Some(pcd::read_bin(vp)?)

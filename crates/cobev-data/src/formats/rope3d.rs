@@ -637,11 +637,12 @@ impl Rope3dDataset {
             cam2ego: ground.cam2ego(),
             image_size: image.dimensions(),
         };
+        let label_path = self.label_path(token)?;
         let objects = kitti_rows_to_objects(
-            self.labels(token)?,
+            kitti::read_labels(&label_path)?,
             &calib,
             classes,
-            &self.label_path(token)?,
+            &label_path,
         )?;
         Ok(Sample {
             id: token.to_string(),
@@ -668,9 +669,7 @@ pub(crate) fn kitti_rows_to_objects(
         .enumerate()
         .map(|(k, o)| {
             Ok(SampleObject {
-                class_id: classes
-                    .classify(&o.kind)
-                    .map_err(|e| DataError::invalid(path, format!("row {}: {e}", k + 1)))?,
+                class_id: classes.classify(&o.kind, path, format_args!("row {}", k + 1))?,
                 ego_box: o.cam_box().map(|b| b.to_ego(calib)),
                 bbox: o.bbox,
                 truncated: o.truncated,

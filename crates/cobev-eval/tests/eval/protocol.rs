@@ -225,6 +225,17 @@ fn write(dir: &std::path::Path, id: &str, text: &str) {
     std::fs::write(dir.join(format!("{id}.txt")), text).unwrap();
 }
 
+/// GT and prediction folders, ids from the GT, no denorm or calib folders.
+fn gt_folders(gt: &std::path::Path, pred: &std::path::Path) -> FolderSpec {
+    FolderSpec {
+        gt: gt.to_path_buf(),
+        pred: pred.to_path_buf(),
+        denorm: None,
+        calib: None,
+        ids_from: IdsFrom::Gt,
+    }
+}
+
 #[test]
 fn folder_rules() {
     let tmp = tempfile::tempdir().unwrap();
@@ -251,13 +262,7 @@ fn folder_rules() {
         "999999",
         &format_labels(&frames[0].pred, Precision::Shortest),
     );
-    let spec = FolderSpec {
-        gt: gt.clone(),
-        pred: pred.clone(),
-        denorm: None,
-        calib: None,
-        ids_from: IdsFrom::Gt,
-    };
+    let spec = gt_folders(&gt, &pred);
     let set = load_folders(&spec, &|| {}).unwrap();
     assert_eq!(set.frames.len(), 60);
     assert!(set.frames[7].pred.is_empty() && set.frames[9].pred.is_empty());
@@ -347,13 +352,7 @@ fn special_files_under_a_label_name_are_errors_naming_them() {
         write(&gt, &f.id, &format_labels(&f.gt, Precision::Shortest));
         write(&pred, &f.id, &format_labels(&f.pred, Precision::Shortest));
     }
-    let spec = FolderSpec {
-        gt: gt.clone(),
-        pred: pred.clone(),
-        denorm: None,
-        calib: None,
-        ids_from: IdsFrom::Gt,
-    };
+    let spec = gt_folders(&gt, &pred);
     assert_eq!(load_folders(&spec, &|| {}).unwrap().frames.len(), 3);
     for dir in [&gt, &pred] {
         // In place of frame 000001's file, which the other folder has too.
